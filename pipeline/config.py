@@ -39,6 +39,11 @@ class ServerConfig(BaseModel):
     """The page shows NO DATA when the newest frame is older than this."""
     token: str = ""
     """Bearer token for state-changing endpoints; generated at start when empty and host is exposed."""
+    source_process: bool = True
+    """``safear serve`` and ``safear run`` render the simulator in a process of its own
+    (``pipeline/sources/process.py``), so that its rendering does not compete with the pipeline for the GIL
+    (measured on 2 cores: pipeline 51 -> 42 ms per frame beside the live simulator). Recordings are read
+    in-process (``pipeline.sources.PROCESS_KINDS`` says why)."""
 
 
 class StudyConfig(BaseModel):

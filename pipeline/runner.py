@@ -8,12 +8,14 @@
 Stage names (``FrameResult.stage_ms`` keys) follow the paper's Table III: preprocess, disparity,
 segmentation, reconstruction, registration, distance, rendering, and total.
 
-Concurrency: segmentation needs only the rectified left image and disparity only the rectified pair, so by
-default (``concurrent=True``) segmentation runs on one persistent worker thread while disparity runs on the
-calling thread (OpenCV and torch release the GIL). The same worker rectifies the right eye during
-preprocessing and draws the right eye during rendering, while the calling thread does the left. Each stage's
-ms is its own wall time, measured on the thread that ran it (for the two-eye stages, until both eyes are
-done); ``total`` is the frame's wall time, which then is less than the sum of the stages.
+Order of stages 2-3: by default (``[disparity] region = "vessel"``) segmentation runs first and disparity is
+matched only in the vessel's window (``vessel_window``: the mask's bounding box plus a margin and the search
+range), since reconstruction reprojects only mask pixels; on the simulator that window is ~40 % of the frame.
+With ``region = "frame"`` the whole frame is matched and, when ``concurrent=True``, segmentation runs beside
+it on one persistent worker thread (OpenCV and torch release the GIL). Either way the worker rectifies the
+right eye during preprocessing and draws the right eye during rendering, while the calling thread does the
+left. Each stage's ms is its own wall time, measured on the thread that ran it (for the two-eye stages, until
+both eyes are done); ``total`` is the frame's wall time, which then can be less than the sum of the stages.
 """
 
 from __future__ import annotations
@@ -22,10 +24,10 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -33,7 +35,7 @@ import numpy as np
 from pipeline.config import SafeARConfig
 from pipeline.distance.capsule import InstrumentDistancer, correct_psm1
 from pipeline.geometry.calibration import StereoCalibration
-from pipeline.perception.disparity import make_disparity
+from pipeline.perception.disparity import make_disparity, vessel_window
 from pipeline.perception.preprocess import FrameError, Rectifier
 from pipeline.perception.reconstruction import Reprojector
 from pipeline.perception.segmentation import VesselSegmenter
@@ -76,13 +78,32 @@ def _kinematics_ok(kin: PsmKinematics | None) -> bool:
 
 
 @dataclass
-class _Perception:
+class Perceived:
+    """One frame after stages 1-4 (``Pipeline.perceive``), waiting for stages 5-7 (``Pipeline.finish``)."""
+
+    frame: StereoFrame
+    timer: _StageTimer
+    status: Status = Status.OK
+    messages: list[str] = field(default_factory=list)
     rect_left: np.ndarray | None = None
     rect_right: np.ndarray | None = None
     disparity: np.ndarray | None = None
     mask: np.ndarray | None = None
     depth: np.ndarray | None = None
     cloud: np.ndarray | None = None
+    wall_ms: float = 0.0
+    """Wall time of stages 1-4, ms."""
+
+    def guarded(self, stage: str, fn: Callable[[], Any]) -> Any:
+        """``fn()`` timed as ``stage``; an exception becomes STAGE_ERROR and a message (None returned): a stage
+        must never take the loop down."""
+        try:
+            with self.timer(stage):
+                return fn()
+        except Exception as exc:
+            self.status |= Status.STAGE_ERROR
+            self.messages.append(f"{stage}: {type(exc).__name__}: {exc}")
+            return None
 
 
 class Pipeline:
@@ -116,6 +137,7 @@ class Pipeline:
         self.concurrent = concurrent
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-worker") if concurrent else None
         self._pool_pid = os.getpid()  # a forked child has no worker thread: it makes its own pool
+        self._streaming = False
         self._global_requested = threading.Event()
         self._last_registration = RegistrationState()
         self._tracking_ok = False
@@ -150,78 +172,146 @@ class Pipeline:
         except Exception as exc:  # reported by the caller as a stage error
             return None, (time.perf_counter() - t0) * 1e3, f"segmentation: {type(exc).__name__}: {exc}"
 
+    def _worker(self) -> ThreadPoolExecutor | None:
+        """The worker thread for the second eye / segmentation, or None: inside ``stream`` the two halves of
+        consecutive frames already keep both cores busy, and a third thread only contends (measured at
+        960x540 on 2 cores: 32.0 fps without it, 29.7 with it)."""
+        return None if self._streaming else self._pool
+
+    def _deferred_refine(self) -> bool:
+        # An estimator that can defer its sub-pixel refinement (SGBM) refines only the vessel mask's pixels, the
+        # only ones reprojected, once the mask is known; its time still counts as disparity.
+        return hasattr(self.disparity, "match") and hasattr(self.disparity, "refine")
+
+    def _frame_concurrent(self, frame, rect_left, rect_right, timer, guarded):
+        """Disparity of the whole frame on this thread while the worker segments: (mask, disparity, error)."""
+        pool = self._worker()
+        pending = pool.submit(self._segment, frame, rect_left) if pool is not None else None
+        deferred = self._deferred_refine()
+        match = self.disparity.match if deferred else self.disparity
+        disparity = guarded("disparity", lambda: match(rect_left, rect_right))
+        mask, seg_ms, seg_error = pending.result() if pending is not None else self._segment(frame, rect_left)
+        timer.ms["segmentation"] = seg_ms
+        if deferred and disparity is not None:
+            raw = disparity
+            disparity = guarded("disparity", lambda: self.disparity.refine(raw, rect_left, rect_right, mask))
+        return mask, disparity, seg_error
+
+    def _vessel_first(self, frame, rect_left, rect_right, timer, guarded):
+        """Segment, then match only the vessel's window (``vessel_window``): (mask, disparity, error).
+
+        No mask (segmentation failed or found nothing): no matching either - nothing would be reprojected."""
+        mask, seg_ms, seg_error = self._segment(frame, rect_left)
+        timer.ms["segmentation"] = seg_ms
+        dc = self.cfg.disparity
+        window = None if mask is None else vessel_window(
+            mask, margin=dc.region_margin, search=dc.min_disparity + dc.num_disparities)
+        if window is None:
+            return mask, None, seg_error
+        rows, cols = window
+        left, right = rect_left[rows, cols], rect_right[rows, cols]
+        deferred = self._deferred_refine()
+
+        def run() -> np.ndarray:
+            if deferred:
+                d = self.disparity.refine(self.disparity.match(left, right), left, right, mask[rows, cols])
+            else:
+                d = self.disparity(left, right)
+            full = np.full(mask.shape, np.nan, np.float32)
+            full[rows, cols] = d
+            return full
+
+        return mask, guarded("disparity", run), seg_error
+
     def __call__(self, frame: StereoFrame) -> FrameResult:
+        """All seven stages of one frame (never raises on bad input)."""
+        return self.finish(self.perceive(frame))
+
+    def stream(self, frames: Iterable[StereoFrame]) -> Iterator[FrameResult]:
+        """Results of ``frames`` in order, stages 1-4 of frame n + 1 overlapping stages 5-7 of frame n (on one
+        extra thread). Stages 1-4 keep no state between frames, so every result equals ``self(frame)``'s; only
+        the throughput changes (measured at 960x540 input on 2 cores: see ``safear bench``'s ``pipelined``)."""
+        it = iter(frames)
+        self._streaming = True
+        try:
+            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-perceive") as front:
+                first = next(it, None)
+                if first is None:
+                    return
+                pending = front.submit(self.perceive, first)
+                while True:
+                    perceived = pending.result()
+                    upcoming = next(it, None)
+                    if upcoming is not None:
+                        pending = front.submit(self.perceive, upcoming)
+                    yield self.finish(perceived)
+                    if upcoming is None:
+                        return
+        finally:
+            self._streaming = False
+
+    def perceive(self, frame: StereoFrame) -> Perceived:
+        """Stages 1-4 (preprocess, segmentation, disparity, reconstruction); stateless between frames."""
         if self._pool is not None and self._pool_pid != os.getpid():
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-worker")
             self._pool_pid = os.getpid()
-        timer = _StageTimer()
-        status = Status.OK
-        messages: list[str] = []
         t_start = time.perf_counter()
-        per = _Perception()
-
-        def guarded(stage: str, fn: Callable[[], Any]) -> Any:
-            nonlocal status
-            try:
-                with timer(stage):
-                    return fn()
-            except Exception as exc:  # a stage must never take the loop down
-                status |= Status.STAGE_ERROR
-                messages.append(f"{stage}: {type(exc).__name__}: {exc}")
-                return None
-
+        per = Perceived(frame=frame, timer=_StageTimer())
+        timer, guarded = per.timer, per.guarded
         if frame.stale:
-            status |= Status.STALE
+            per.status |= Status.STALE
         if frame.left is None:
-            status |= Status.LEFT_MISSING
+            per.status |= Status.LEFT_MISSING
         if frame.right is None:
-            status |= Status.RIGHT_MISSING
+            per.status |= Status.RIGHT_MISSING
 
         # 1. preprocessing (rectify + resize)
         if frame.left is not None and frame.right is not None:
             try:
                 with timer("preprocess"):
-                    per.rect_left, per.rect_right = self.rectifier(frame.left, frame.right, executor=self._pool)
+                    per.rect_left, per.rect_right = self.rectifier(frame.left, frame.right, executor=self._worker())
             except FrameError as exc:
-                status |= Status.FRAME_CORRUPT
-                messages.append(f"preprocess: {exc}")
+                per.status |= Status.FRAME_CORRUPT
+                per.messages.append(f"preprocess: {exc}")
             except Exception as exc:
-                status |= Status.STAGE_ERROR
-                messages.append(f"preprocess: {type(exc).__name__}: {exc}")
+                per.status |= Status.STAGE_ERROR
+                per.messages.append(f"preprocess: {type(exc).__name__}: {exc}")
 
         # 2-4. disparity, segmentation, masked reprojection
         if per.rect_left is not None:
             rect_left = per.rect_left
-            pending = self._pool.submit(self._segment, frame, rect_left) if self._pool is not None else None
-            # An estimator that can defer its sub-pixel refinement (SGBM) refines only the vessel mask's pixels,
-            # the only ones reprojected, once the mask is known; its time still counts as disparity.
-            deferred = hasattr(self.disparity, "match") and hasattr(self.disparity, "refine")
-            match = self.disparity.match if deferred else self.disparity
-            per.disparity = guarded("disparity", lambda: match(rect_left, per.rect_right))
-            per.mask, seg_ms, seg_error = pending.result() if pending is not None else self._segment(frame, rect_left)
-            timer.ms["segmentation"] = seg_ms
-            if deferred and per.disparity is not None:
-                raw_disparity, where = per.disparity, per.mask
-                per.disparity = guarded(
-                    "disparity", lambda: self.disparity.refine(raw_disparity, rect_left, per.rect_right, where))
+            if self.cfg.disparity.region == "vessel":
+                per.mask, per.disparity, seg_error = self._vessel_first(frame, rect_left, per.rect_right, timer, guarded)
+            else:
+                per.mask, per.disparity, seg_error = self._frame_concurrent(frame, rect_left, per.rect_right, timer,
+                                                                            guarded)
             if seg_error is not None:
-                status |= Status.STAGE_ERROR
-                messages.append(seg_error)
+                per.status |= Status.STAGE_ERROR
+                per.messages.append(seg_error)
             if per.mask is not None and not per.mask.any():
-                status |= Status.EMPTY_MASK
+                per.status |= Status.EMPTY_MASK
             if per.disparity is not None and per.mask is not None:
                 recon = guarded("reconstruction", lambda: self.reprojector(per.disparity, per.mask))
                 if recon is not None:
                     per.depth = recon.depth_m
                     per.cloud = recon.points_ecm
+        per.wall_ms = (time.perf_counter() - t_start) * 1e3
+        return per
+
+    def finish(self, per: Perceived) -> FrameResult:
+        """Stages 5-7 (registration, distance, rendering) of a ``perceive``d frame; frames must be finished in
+        order (registration tracks from one frame to the next)."""
+        t_start = time.perf_counter()
+        frame, timer, messages, guarded = per.frame, per.timer, per.messages, per.guarded
+
         cloud_ok = per.cloud is not None and len(per.cloud) >= self.cfg.registration.min_points
-        if per.rect_left is not None and not cloud_ok and not (status & Status.EMPTY_MASK):
-            status |= Status.FEW_POINTS
+        if per.rect_left is not None and not cloud_ok and not (per.status & Status.EMPTY_MASK):
+            per.status |= Status.FEW_POINTS
 
         # 5. registration (global once / on request / after loss, ICP every frame)
         reg = self._last_registration
         if self.registrar is None:
-            status |= Status.PREOP_MISSING
+            per.status |= Status.PREOP_MISSING
             if self.preop_error is not None:
                 messages.append(f"preop: {self.preop_error}")
         elif cloud_ok:
@@ -232,9 +322,9 @@ class Pipeline:
                 reg = new
                 self._tracking_ok = reg.mode in ("global", "icp") and reg.T_ecm_preop is not None
         if reg.mode == "global":
-            status |= Status.GLOBAL_REGISTRATION
+            per.status |= Status.GLOBAL_REGISTRATION
         if reg.mode == "lost":
-            status |= Status.TRACKING_LOST
+            per.status |= Status.TRACKING_LOST
             self._tracking_ok = False
         self._last_registration = reg
 
@@ -243,15 +333,15 @@ class Pipeline:
         psm2 = InstrumentDistance()
         images_ok = per.rect_left is not None
         if not _kinematics_ok(frame.psm1):
-            status |= Status.PSM1_KINEMATICS_MISSING
+            per.status |= Status.PSM1_KINEMATICS_MISSING
         if not _kinematics_ok(frame.psm2):
-            status |= Status.PSM2_KINEMATICS_MISSING
+            per.status |= Status.PSM2_KINEMATICS_MISSING
         if images_ok:
             with timer("distance"):
-                if not (status & Status.PSM1_KINEMATICS_MISSING):
+                if not (per.status & Status.PSM1_KINEMATICS_MISSING):
                     tip, rcm = correct_psm1(self.calibration.T_psm2_psm1, frame.psm1)
                     psm1 = guarded("distance", lambda: self._distance(tip, rcm, per.cloud, reg)) or psm1
-                if not (status & Status.PSM2_KINEMATICS_MISSING):
+                if not (per.status & Status.PSM2_KINEMATICS_MISSING):
                     kin = frame.psm2
                     psm2 = (
                         guarded("distance", lambda: self._distance(kin.tip_ecm, kin.rcm_ecm, per.cloud, reg))
@@ -273,9 +363,9 @@ class Pipeline:
                         left_img, right_img,
                         T_ecm_preop=reg.T_ecm_preop if self._tracking_ok or reg.mode == "lost" else None,
                         psm1=psm1, psm2=psm2,
-                        stale=bool(status & (Status.STALE | Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT)),
-                        status=status,
-                        executor=self._pool,
+                        stale=bool(per.status & (Status.STALE | Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT)),
+                        status=per.status,
+                        executor=self._worker(),
                     ),
                 )
                 if out is not None:
@@ -283,14 +373,14 @@ class Pipeline:
             if overlay_left is None:
                 overlay_left, overlay_right = left_img, right_img
 
-        timer.ms["total"] = (time.perf_counter() - t_start) * 1e3
+        timer.ms["total"] = per.wall_ms + (time.perf_counter() - t_start) * 1e3
         stage_ms = {name: timer.ms.get(name, 0.0) for name in STAGES}
         stage_ms["total"] = timer.ms["total"]
         return FrameResult(
             seq=frame.seq,
             stamp_s=frame.stamp_s,
             processed_wall_s=time.time(),
-            status=status,
+            status=per.status,
             psm1=psm1,
             psm2=psm2,
             registration=reg,

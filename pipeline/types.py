@@ -60,15 +60,16 @@ class PsmKinematics:
 @dataclass
 class FrameTruth:
     """What the simulator knows about a frame; absent for real data. Images at the working resolution,
-    in the rectified left camera."""
+    in the rectified left camera; None when the source was asked not to render them (the live console, which
+    shows no per-pixel truth: ``SimSource(truth_images=False)``)."""
 
-    depth_m: np.ndarray
+    depth_m: np.ndarray | None
     """(h, w) float32 m, z in rect_lcam; NaN where no surface."""
-    disparity_px: np.ndarray
+    disparity_px: np.ndarray | None
     """(h, w) float32 px at working resolution; NaN where no surface."""
-    vessel_mask: np.ndarray
+    vessel_mask: np.ndarray | None
     """(h, w) bool, visible vessel pixels."""
-    instrument_mask: np.ndarray
+    instrument_mask: np.ndarray | None
     """(h, w) bool, visible instrument pixels."""
     T_ecm_preop: np.ndarray
     """(4, 4) true pose of the pre-op model in ecm."""

@@ -3,7 +3,10 @@
 Both run in one process over the same pre-rendered simulated frames, so the ratio compares like with like.
 The paper-faithful configuration differs from the default where the paper made another choice:
 the instrument is sampled as cylinder points with a k-NN distance, segmentation runs at full resolution,
-and the stages run one after another (the default segments on a worker thread while disparity runs).
+disparity is matched over the whole frame, and the stages run one after another (the default segments first
+and matches only the vessel's window). ``pipelined`` is the default configuration run as ``Pipeline.stream``
+(stages 1-4 of the next frame beside stages 5-7 of this one), as ``safear run`` does; it is timed after the
+interleaved columns, over the same frames.
 Reported per configuration: median ms per stage (the paper's Table III), FPS, and the run's peak memory.
 """
 
@@ -24,6 +27,7 @@ from pipeline.sources.sim import SimSource
 PAPER_OVERRIDES: dict[str, Any] = {
     "distance": {"method": "knn_cylinder"},
     "segmentation": {"full_resolution": True},
+    "disparity": {"region": "frame"},
 }
 WARMUP_FRAMES = 5
 
@@ -63,12 +67,37 @@ def _measure(
     }
 
 
+def _measure_stream(cfg: SafeARConfig, source: SimSource, frames: list, *, progress: bool) -> dict[str, Any]:
+    """FPS of ``Pipeline.stream`` over the timed frames: frames / wall time of the whole stream."""
+    pipe = build_pipeline(cfg, source)
+    try:
+        for frame in frames[:WARMUP_FRAMES]:
+            pipe(frame)
+        timed = frames[WARMUP_FRAMES:]
+        stage: dict[str, list[float]] = {s: [] for s in (*STAGES, "total")}
+        t0 = time.perf_counter()
+        for result in tqdm(pipe.stream(timed), total=len(timed), disable=not progress, desc="bench pipelined",
+                           unit="frame"):
+            for s, v in stage.items():
+                v.append(result.stage_ms.get(s, 0.0))
+        wall = time.perf_counter() - t0
+    finally:
+        pipe.close()
+    return {
+        "fps": len(timed) / wall if wall > 0 else float("nan"),
+        "stage_ms": {s: float(np.median(v)) for s, v in stage.items()},
+        "stage_ms_std": {s: float(np.std(v)) for s, v in stage.items()},
+        "frames": len(timed),
+    }
+
+
 def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None, progress: bool = True) -> dict[str, Any]:
     """Pre-render ``frames`` simulated frames, then time the configurations over them.
 
     ``default``: SafeAR's configuration (segmentation and the right eye on a worker thread);
     ``default_sequential``: the same stages one after another (what the concurrency buys);
-    ``paper``: the paper-faithful configuration (``PAPER_OVERRIDES``, sequential).
+    ``paper``: the paper-faithful configuration (``PAPER_OVERRIDES``, sequential);
+    ``pipelined``: the default configuration through ``Pipeline.stream`` (frame-level overlap).
     """
     if frames <= WARMUP_FRAMES:
         raise ValueError(f"bench needs more than {WARMUP_FRAMES} frames")
@@ -82,6 +111,7 @@ def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None
         },
         source, rendered, progress=progress,
     )
+    measured["pipelined"] = _measure_stream(cfg, source, rendered, progress=progress)
     default, paper = measured["default"], measured["paper"]
     w, h = cfg.camera.work_width, cfg.camera.work_height
     native = rendered[0].left.shape[1::-1] if rendered[0].left is not None else (0, 0)
@@ -89,6 +119,7 @@ def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None
         "default": default,
         "paper": paper,
         "default_sequential": measured["default_sequential"],
+        "pipelined": measured["pipelined"],
         "ratio": default["fps"] / paper["fps"] if paper["fps"] > 0 else float("nan"),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "work_size": [w, h],
@@ -122,6 +153,8 @@ def format_bench(report: dict[str, Any]) -> str:
             lines.append("-" * 94)
         lines.append(f"{label:<46}{d['stage_ms'][key]:>16.2f}{q['stage_ms'][key]:>16.2f}{p['stage_ms'][key]:>16.2f}")
     lines.append(f"{'FPS':<46}{d['fps']:>16.2f}{q['fps']:>16.2f}{p['fps']:>16.2f}")
+    if "pipelined" in report:
+        lines.append(f"{'FPS, default pipelined (Pipeline.stream)':<46}{report['pipelined']['fps']:>16.2f}")
     lines.append(f"ratio default/paper: {report['ratio']:.2f}x   peak RSS {report['peak_rss_mb']:.0f} MB")
     if "load_average" in report:
         lines.append("load average (1, 5, 15 min): " + " ".join(f"{x:.2f}" for x in report["load_average"]))

@@ -523,7 +523,7 @@ LIVE_SIM_SCALE = 1.0 / 3.0
 
 
 def _default_source_factory(spec: str, cfg: SafeARConfig) -> Any:
-    from pipeline.sources import open_source
+    from pipeline.sources import open_source_process
 
     kind, _, arg = spec.partition(":")
     if kind == "sim":
@@ -531,8 +531,9 @@ def _default_source_factory(spec: str, cfg: SafeARConfig) -> Any:
             scale = float(arg) if arg else LIVE_SIM_SCALE
         except ValueError:
             raise ValueError(f"sim source: scale must be a number, got {arg!r} (sim or sim:SCALE)") from None
-        return open_source("sim", cfg, realtime=True, scale=scale)
-    return open_source(spec, cfg, realtime=True)
+        return open_source_process("sim", cfg, prefetch=False, realtime=True, scale=scale)
+    # Live: the feed asks for each frame just in time (a prefetched frame would only age in the pipe).
+    return open_source_process(spec, cfg, prefetch=False, realtime=True)
 
 
 def _default_pipeline_factory(cfg: SafeARConfig, source: Any) -> Any:
@@ -578,7 +579,8 @@ class PerceptionLoop:
     Args:
         cfg: the product configuration (``server.jpeg_quality`` is used here).
         source: the initial source spec ("sim", "dataset:DIR", ...).
-        source_factory: ``(spec, cfg) -> source``; default ``pipeline.sources.open_source(..., realtime=True)``.
+        source_factory: ``(spec, cfg) -> source``; default ``pipeline.sources.open_source_process(..., realtime=True)``
+            (sim / dataset / rosbag in a child process, see ``[server] source_process``).
         pipeline_factory: ``(cfg, source) -> pipeline``; default ``pipeline.runner.build_pipeline``.
         sessions: the session manager frames are handed to; default one with a ``NullSink``.
         feed: how frames are pulled from the source (``FeedMode``).

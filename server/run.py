@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,7 @@ from pipeline.config import SafeARConfig
 from pipeline.evaluation.accuracy import DistanceErrorMetric, registration_error_m
 from pipeline.evaluation.metrics import depth_metrics, segmentation_metrics
 from pipeline.runner import STAGES, Pipeline, build_pipeline
-from pipeline.sources import open_source
+from pipeline.sources import open_source_process
 from pipeline.types import FrameResult
 
 
@@ -68,11 +70,11 @@ def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | No
             registration_error_m(T, truth.T_ecm_preop, preop_points)
             if T is not None and preop_points is not None else float("nan")
         )
-        if result.vessel_mask is not None:
+        if result.vessel_mask is not None and truth.vessel_mask is not None:
             row["dice"] = segmentation_metrics(result.vessel_mask, truth.vessel_mask)["dice"]
         else:
             row["dice"] = float("nan")
-        if result.depth_m is not None and result.vessel_mask is not None:
+        if result.depth_m is not None and result.vessel_mask is not None and truth.depth_m is not None:
             est = np.where(result.vessel_mask, result.depth_m, np.nan)
             dm = depth_metrics(est, truth.depth_m)
             row["vessel_depth_mae_mm"] = dm["mae_mm"]
@@ -144,7 +146,8 @@ def json_safe(value: Any) -> Any:
 
 
 def format_summary(summary: dict[str, Any]) -> str:
-    lines = [f"frames {summary['frames']}   pipeline {summary['fps']:.1f} FPS   wall {summary['wall_fps']:.1f} FPS"]
+    lines = [f"frames {summary['frames']}   wall {summary['wall_fps']:.1f} FPS (throughput)   "
+             f"per-frame processing {1e3 / summary['fps'] if summary['fps'] else float('nan'):.1f} ms"]
     lines.append("stage ms (median): " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()))
     if "distance_error_mm" in summary:
         d = summary["distance_error_mm"]
@@ -186,6 +189,12 @@ def _replay_truth(source: str, rows: list[dict[str, Any]], risk_m: float) -> dic
     return replay_truth_report(arg, pd.DataFrame(rows), risk_m=risk_m)
 
 
+def _close(source: Any) -> None:
+    close = getattr(source, "close", None)
+    if callable(close):
+        close()
+
+
 def run_headless(
     cfg: SafeARConfig,
     *,
@@ -200,8 +209,13 @@ def run_headless(
     """Run the pipeline over ``frames`` frames of ``source``; write the outputs; return the summary."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    src = open_source(source, cfg, realtime=realtime, frames=frames, scale=scale)
-    pipe = build_pipeline(cfg, src, matrix_overrides=matrix_overrides)
+    # Offline, the source reads frame n + 1 in its own process while the pipeline works on frame n.
+    src = open_source_process(source, cfg, prefetch=not realtime, realtime=realtime, frames=frames, scale=scale)
+    try:
+        pipe = build_pipeline(cfg, src, matrix_overrides=matrix_overrides)
+    except BaseException:
+        _close(src)
+        raise
     preop_points = pipe.preop.vertices if pipe.preop is not None else None
     w, h = pipe.rectified.size
     fps = float(getattr(src, "fps", 30.0) or 30.0)
@@ -211,18 +225,24 @@ def run_headless(
     total = frames if frames is not None else getattr(src, "num_frames", None)
     igtl = _start_igtl(cfg, pipe)
     t0 = time.perf_counter()
+    # Stages 1-4 of frame n + 1 run beside stages 5-7 of frame n (Pipeline.stream); the source reads ahead
+    # in its own process; videos and rows are written here, between frames.
+    limited = src if frames is None else (f for f, _ in zip(src, range(frames)))
+    blank = np.zeros((h, w, 3), np.uint8)
+
+    def write(left: np.ndarray | None, right: np.ndarray | None) -> None:
+        for writer, img in zip(writers, (left, right)):
+            writer.write(img if img is not None else blank)
+
     try:
-        for i, frame in enumerate(tqdm(src, total=total, disable=not progress, desc="safear run", unit="frame")):
-            if frames is not None and i >= frames:
-                break
-            result = pipe(frame)
+        for result in tqdm(pipe.stream(limited), total=total, disable=not progress, desc="safear run", unit="frame"):
             if igtl is not None:
                 igtl.publish(result)  # non-blocking: a slow or absent Slicer never slows the run
-            for writer, img in zip(writers, (result.overlay_left, result.overlay_right)):
-                writer.write(img if img is not None else np.zeros((h, w, 3), np.uint8))
+            write(result.overlay_left, result.overlay_right)
             rows.append(frame_row(result, pipe, preop_points))
     finally:
         pipe.close()
+        _close(src)
         for writer in writers:
             writer.release()
         if igtl is not None:

@@ -64,6 +64,16 @@ class DisparityConfig(BaseModel):
     """WLS smoothness weight ("sgbm_wls"; 4000 with sigma 1.0 measured best on Middlebury motorcycle)."""
     wls_sigma_color: float = 1.0
     """WLS edge sensitivity to the guide image ("sgbm_wls")."""
+    region: Literal["vessel", "frame"] = "vessel"
+    """Where to match. "vessel": segmentation runs first and the estimator sees only the vessel mask's bounding
+    box, grown by ``region_margin`` px and, to the left, by the search range (``vessel_window``); the
+    reconstruction reprojects only mask pixels, so nothing it uses changes (SGBM's disparity on the mask was
+    identical to the whole frame's on the simulator) while matching costs 40 % of the whole frame there (the
+    vessel spans a third of the width). "frame": the whole frame, matched concurrently with segmentation
+    (the paper's order); outside the window "vessel" leaves NaN."""
+    region_margin: int = 16
+    """Margin around the vessel's bounding box in "vessel" region mode, px (>= 0): lets SGBM's path
+    aggregation and speckle filter settle before they reach the vessel's pixels."""
     wls_min_confidence: float = 0.0
     """Keep WLS output only where its confidence map (0..255) reaches this; 0 = dense map ("sgbm_wls").
     Measured on motorcycle: thresholding at 50 drops density 0.91 -> 0.78 and raises bad-2 15.6 -> 25 %
@@ -74,6 +84,13 @@ class DisparityConfig(BaseModel):
     def _multiple_of_16(cls, v: int) -> int:
         if v <= 0 or v % 16:
             raise ValueError("must be a positive multiple of 16")
+        return v
+
+    @field_validator("region_margin")
+    @classmethod
+    def _non_negative(cls, v: int) -> int:
+        if v < 0:
+            raise ValueError("must be >= 0")
         return v
 
     @field_validator("block_size")
@@ -232,6 +249,32 @@ def _gradient_u8(grey: np.ndarray, cap: int) -> np.ndarray:
     cap = int(np.clip(cap, 1, 127))
     gx = cv2.Sobel(grey, cv2.CV_16S, 1, 0, ksize=3)
     return cv2.convertScaleAbs(np.clip(gx, -cap, cap) + cap)
+
+
+def vessel_window(mask: np.ndarray, *, margin: int, search: int) -> tuple[slice, slice] | None:
+    """The image window that matching needs for the disparity of every mask pixel.
+
+    Args:
+        mask: (h, w) bool, the pixels whose disparity is wanted (the vessel mask, rect_lcam).
+        margin: px added on every side of the mask's bounding box.
+        search: ``min_disparity + num_disparities``: the window also reaches this far left of the box, so that
+            the estimator's own invalid left border (no room for the search range) falls outside the box.
+    Returns:
+        (rows, cols) slices into the (h, w) image, or None when the mask is empty. The window is at least
+        ``search + 16`` px wide when the image allows (SGBM needs more columns than its search range).
+    """
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    y0, y1 = max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, h)
+    x0, x1 = max(int(cols[0]) - margin - search, 0), min(int(cols[-1]) + 1 + margin, w)
+    short = search + 16 - (x1 - x0)
+    if short > 0:
+        x1 = min(x1 + short, w)
+        x0 = max(x1 - search - 16, 0)
+    return slice(y0, y1), slice(x0, x1)
 
 
 def to_fixed(disparity: np.ndarray, *, min_disparity: int = 0) -> np.ndarray:

@@ -128,6 +128,9 @@ def _ort_session(model_bytes: bytes, threads: int):
         so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # ORT's pool threads spin-wait for work after each run by default; on a 2-core machine that spinning
+    # takes the core from the disparity and rendering threads running beside segmentation.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
 
 

@@ -189,6 +189,13 @@ def normalise(image: np.ndarray, norm: Normalisation, fov: np.ndarray | None = N
         g = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(image[..., 1])
         x = g.astype(np.float32)[None]
     elif norm == "bgr_standardise":
+        if fov is None:
+            # The live path (every frame): OpenCV's one-pass per-channel mean and population std, the same
+            # statistics as numpy's, at a fraction of the cost.
+            mean, std = (v.reshape(3) for v in cv2.meanStdDev(image))
+            x = cv2.subtract(image, tuple(mean.tolist()) + (0.0,), dtype=cv2.CV_32F)
+            x = cv2.multiply(x, tuple((1.0 / (std + 1.0)).tolist()) + (0.0,))
+            return np.ascontiguousarray(x.transpose(2, 0, 1))
         x = image.astype(np.float32).transpose(2, 0, 1)
     else:
         raise ValueError(f"unknown normalisation {norm!r}")

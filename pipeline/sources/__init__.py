@@ -43,7 +43,8 @@ def open_source(
 
         if scale is None:
             scale = cfg.sim.live_scale if realtime else 1.0
-        return SimSource(cfg, scale=scale, frames=frames, realtime=realtime)
+        # Live (the console) needs no per-pixel truth; offline runs score against it.
+        return SimSource(cfg, scale=scale, frames=frames, realtime=realtime, truth_images=not realtime)
     if kind == "dataset":
         from pipeline.sources.dataset import DatasetSource
 
@@ -65,6 +66,24 @@ def open_source(
             raise SourceError(f"rosbridge source unavailable: {exc}") from exc
         return open_rosbridge(arg, cfg)
     raise SourceError(f"unknown source {spec!r}: expected sim, dataset:DIR, rosbag:PATH or rosbridge:ws://HOST:PORT")
+
+
+PROCESS_KINDS = ("sim",)
+"""Source kinds that ``open_source_process`` runs in a child process: the simulator, whose rendering is
+Python and numpy holding the GIL. Not the recordings: they decode in OpenCV threads that release the GIL
+already, and pickling 960x540 frames between processes cost more than it saved (rosbag replay in-process
+27.7 fps, in a child 26.1 fps, measured); not rosbridge (its connection state is live)."""
+
+
+def open_source_process(spec: str, cfg: SafeARConfig, *, prefetch: bool, **kwargs: Any) -> Any:
+    """``open_source`` in a process of its own (``pipeline.sources.process.ProcessSource``) when the spec's kind
+    is in ``PROCESS_KINDS`` and ``[server] source_process`` is on; otherwise in this process. ``prefetch``: read
+    the next frame while the caller works on this one (offline replay; not for live, wall-clock sources)."""
+    if cfg.server.source_process and spec.partition(":")[0] in PROCESS_KINDS:
+        from pipeline.sources.process import ProcessSource
+
+        return ProcessSource(spec, cfg, prefetch=prefetch, **kwargs)
+    return open_source(spec, cfg, **kwargs)
 
 
 def _accepts(cls: type, name: str) -> bool:

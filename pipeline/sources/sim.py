@@ -46,6 +46,8 @@ class SimSource:
         start_frame: index of the first frame yielded.
         realtime: pace iteration to ``sim.fps`` of wall-clock time; when rendering falls behind, late frames
             are skipped (as a live camera would drop them) so that ``stamp_s`` keeps up with the wall clock.
+        truth_images: render the per-pixel truth (depth, disparity, masks; about 3 ms a frame at 640x360).
+            Off, ``FrameTruth`` still carries the true poses and distances, its image fields are None.
 
     Attributes: ``calibration`` (true calibration at the rendered size), ``preop_vertices`` (V, 3) m and
     ``preop_faces`` (F, 3) (the vessel in the pre-op frame), ``T_ecm_preop`` (its true pose), ``fps``,
@@ -53,8 +55,9 @@ class SimSource:
     """
 
     def __init__(self, cfg: SafeARConfig, *, scale: float = 1.0, frames: int | None = None, start_frame: int = 0,
-                 realtime: bool = False):
+                 realtime: bool = False, truth_images: bool = True):
         self.cfg = cfg
+        self.truth_images = truth_images
         sim = cfg.sim
         self.phantom: Phantom = build_phantom(sim)
         self.script = TaskScript(sim, self.phantom)
@@ -116,12 +119,12 @@ class SimSource:
             states = [self.script.state(stamp - dt), state, self.script.state(stamp + dt)]
         else:
             states = [state]
-        left, right, timg = self.renderer.render(states, frame_key=index)
+        left, right, timg = self.renderer.render(states, frame_key=index, truth=self.truth_images)
         psm1, psm2 = self.kinematics.report(state, index, stamp)
         d1, d2 = self.truth_distances(state)
         truth = FrameTruth(
-            depth_m=timg.depth_m, disparity_px=timg.disparity_px,
-            vessel_mask=timg.vessel_mask, instrument_mask=timg.instrument_mask,
+            depth_m=timg.depth_m if timg else None, disparity_px=timg.disparity_px if timg else None,
+            vessel_mask=timg.vessel_mask if timg else None, instrument_mask=timg.instrument_mask if timg else None,
             T_ecm_preop=self.T_ecm_preop,
             psm1_tip_ecm=state.psm1.tip_ecm.copy(), psm1_rcm_ecm=state.psm1.rcm_ecm.copy(),
             psm2_tip_ecm=state.psm2.tip_ecm.copy(), psm2_rcm_ecm=state.psm2.rcm_ecm.copy(),

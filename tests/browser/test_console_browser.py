@@ -45,11 +45,11 @@ def _scene_pixels(page) -> tuple[int, float]:
     return coloured, float(img.std())
 
 
-def _open_operator(browser, url):
+def _open_operator(browser, url, path="/"):
     page = browser.new_page(viewport={"width": 1600, "height": 1000})
     errors = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(url + "/")
+    page.goto(url + path)
     wait_js(page, "window.safearStats && window.safearStats.video.sides.left && window.safearStats.video.sides.left.frames > 5")
     return page, errors
 
@@ -100,8 +100,15 @@ def test_operator_console_end_to_end(browser, fake_console):
     assert page.locator("#c-source").inner_text() == "simulator truth"
     assert page.locator("#c-cam").inner_text() == "not measured"
 
-    # the 3D scene: viser's WebGL canvas inside the iframe (another site: its own renderer process) draws
-    # the instruments and the vessel
+    # the 3D scene: this machine has no GPU, so Chromium renders WebGL in software and the page starts with
+    # the 3D view paused (it would take the CPU the overlay needs); "Show 3D view" loads it. Then viser's
+    # WebGL canvas inside the iframe (another site: its own renderer process) draws the instruments and vessel.
+    assert page.evaluate("window.safearStats.softwareWebgl") is True
+    assert page.evaluate("window.safearStats.scene") == "paused"
+    assert page.evaluate("document.getElementById('scene')") is None
+    page.locator("#scene-show").click()
+    assert page.evaluate("window.safearStats.scene") == "live"
+    assert "fixedDpr=0.5" in page.evaluate("document.getElementById('scene').src")
     assert page.evaluate("new URL(document.getElementById('scene').src).hostname") == "localhost"
     page.frame_locator("#scene").locator("canvas").first.wait_for(timeout=20000)
     deadline = time.time() + 20
@@ -159,7 +166,7 @@ def test_four_clients_keep_frame_rate_and_closing_one_does_not_disturb(browser, 
     # An operator console with the 3D scene, a second operator console, the surgeon's stereo viewer and a
     # second monitor. Only one page renders the 3D scene: four software-rendered WebGL views would measure
     # this CPU-only machine's rasteriser, not the console.
-    paths = ["/", "/?scene=off", "/surgeon?eyes=stereo", "/surgeon"]
+    paths = ["/?scene=on", "/?scene=off", "/surgeon?eyes=stereo", "/surgeon"]
     pages = [_open(browser, fake_console.url, p) for p in paths]
     snaps = measure(pages, 4.0)
     for path, s in zip(paths, snaps):
@@ -353,7 +360,7 @@ def test_page_survives_server_restart(browser, console_cfg, browser_static):
     port = free_port()
     src_f, pipe_f, _ = fake_factories()
     console = LiveConsole(cfg, port=port, static_dir=browser_static, source_factory=src_f, pipeline_factory=pipe_f).start()
-    page, errors = _open_operator(browser, console.url)
+    page, errors = _open_operator(browser, console.url, "/?scene=on")
     before = page.evaluate("window.safearStats.video.connects")
     console.stop()
     wait_js(page, "!window.safearStats.video.connected", 5.0)
@@ -416,8 +423,12 @@ def test_real_pipeline_console(browser, console_cfg, browser_static):
         finally:
             plain.close()
 
+        # the default operator console: on this GPU-less machine its 3D view starts paused (software WebGL
+        # would take 1.5 of the 2 cores); measured first as the default page, then with the 3D view forced on
+        # (printed for the record, not asserted: that measures Chromium's software rasteriser)
         pages.append(_open(browser, console.url, "/"))
         page = pages[0]
+        assert page.evaluate("window.safearStats.scene") == "paused"
         wait_js(page, "window.safearStats.video.sides.left.frames > 10", 60)
         frames0 = console.state()["engine"]["frames"]
         snap = measure([page], 8.0)[0]
@@ -425,13 +436,23 @@ def test_real_pipeline_console(browser, console_cfg, browser_static):
         print(f"\n[real pipeline] pipeline {engine['fps']:.1f} fps, process {engine['process_ms']} ms, "
               f"sim fetch {engine['fetch_ms']} ms, dropped {engine['dropped']}; {load_text()}")
         _capacity("real pipeline, 1 client", snap, engine["frames"] - frames0)
-        _report("real pipeline, 1 client (operator with 3D)", snap, (min_fps, max_p95))
-        page.frame_locator("#scene").locator("canvas").first.wait_for(timeout=20000)
-        _hide_scene_notices(page, panel=False)
-        page.wait_for_timeout(500)
-        page.screenshot(path=str(ARTIFACTS / "console.png"))
+        _report("real pipeline, 1 client (operator, default page: 3D paused)", snap, (min_fps, max_p95))
         assert snap["video"]["seqErrors"] == 0 and math.isfinite(snap["latency"]["p95"])
         assert snap["window_fps"] >= min_fps and snap["latency"]["p95"] <= max_p95
+
+        forced = _open(browser, console.url, "/?scene=on")
+        try:
+            wait_js(forced, "window.safearStats.video.sides.left.frames > 10", 60)
+            forced.frame_locator("#scene").locator("canvas").first.wait_for(timeout=20000)
+            snap3d = measure([forced], 6.0)[0]
+            _report("real pipeline, 1 client (operator with the 3D view forced on, software WebGL; not asserted)",
+                    snap3d, (min_fps, max_p95))
+            _hide_scene_notices(forced, panel=False)
+            forced.wait_for_timeout(500)
+            forced.screenshot(path=str(ARTIFACTS / "console.png"))
+            assert snap3d["video"]["seqErrors"] == 0
+        finally:
+            forced.close()
 
         paths = ("/", "/?scene=off", "/surgeon?eyes=stereo", "/surgeon")
         for path in paths[1:]:
@@ -447,6 +468,15 @@ def test_real_pipeline_console(browser, console_cfg, browser_static):
         pages[3].screenshot(path=str(ARTIFACTS / "surgeon.png"))
         for s in snaps:
             assert s["video"]["seqErrors"] == 0
+            assert s["window_fps"] >= min_fps and s["latency"]["p95"] <= max_p95
+
+        # close the second operator console halfway through a measurement: the other three draw on
+        closing = pages.pop(1)
+        snaps = measure(pages, 6.0, during=closing.close)
+        for path, s in zip((paths[0], *paths[2:]), snaps):
+            _report(f"real pipeline, closing one of 4 mid-window: {path}", s, (min_fps, max_p95))
+        for s in snaps:
+            assert s["video"]["seqErrors"] == 0 and s["video"]["connects"] == 1
             assert s["window_fps"] >= min_fps and s["latency"]["p95"] <= max_p95
     finally:
         for p in pages:

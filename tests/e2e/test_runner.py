@@ -260,3 +260,74 @@ def test_forked_child_gets_its_own_worker(pipe, good_frame):
     proc.join(timeout=30)
     assert known and proc.exitcode == 0
     assert not Status(status) & Status.STAGE_ERROR
+
+
+def test_streamed_frames_equal_frame_by_frame_results(cfg, sim_source):
+    """``Pipeline.stream`` overlaps stages 1-4 of the next frame with 5-7 of this one; stages 1-4 keep no state,
+    so each streamed result equals the frame-by-frame one (to RANSAC's thread nondeterminism on frame 1)."""
+    frames = [sim_source.frame(i) for i in (40, 41, 42, 43)]
+    with build_pipeline(cfg, sim_source) as one, build_pipeline(cfg, sim_source) as streamed:
+        expected = [one(f) for f in frames]
+        got = list(streamed.stream(iter(frames)))
+        assert streamed._streaming is False  # the worker thread is used again after the stream
+    assert [r.seq for r in got] == [f.seq for f in frames]
+    for a, b in zip(expected, got):
+        np.testing.assert_array_equal(a.disparity_px, b.disparity_px)
+        np.testing.assert_array_equal(a.vessel_mask, b.vessel_mask)
+        np.testing.assert_array_equal(a.vessel_cloud_ecm, b.vessel_cloud_ecm)
+        np.testing.assert_array_equal(a.overlay_left.shape, b.overlay_left.shape)
+        assert a.status == b.status and a.registration.mode == b.registration.mode
+        assert a.psm2.cloud_distance_m == b.psm2.cloud_distance_m
+        assert abs(a.psm1.distance_m - b.psm1.distance_m) < 2e-4 and abs(a.psm2.distance_m - b.psm2.distance_m) < 2e-4
+        assert b.stage_ms["total"] >= b.stage_ms["registration"] + b.stage_ms["segmentation"]
+    assert list(build_pipeline(cfg, sim_source).stream(iter([]))) == []
+
+
+def test_bad_frames_inside_a_stream(cfg, sim_source, good_frame):
+    """A corrupt frame in the middle of a stream is flagged like a single call, and the stream goes on."""
+    import dataclasses
+
+    bad = dataclasses.replace(good_frame, seq=99, left=good_frame.left[:10])
+    with build_pipeline(cfg, sim_source) as pipe:
+        results = list(pipe.stream([good_frame, bad, good_frame]))
+    assert [r.seq for r in results] == [good_frame.seq, 99, good_frame.seq]
+    assert results[1].status & Status.FRAME_CORRUPT and not results[1].psm1.known
+    assert results[2].psm1.known and results[2].psm2.known
+
+
+def test_vessel_window_matching_equals_whole_frame_on_the_vessel(cfg, sim_source, good_frame):
+    """``region = "vessel"`` matches only the vessel's window: on the mask's pixels the disparity equals the
+    whole frame's (SGBM's paths settle within the margin), outside the window it is NaN, and the window is
+    smaller than the frame."""
+    from pipeline.perception.disparity import vessel_window
+
+    frame_cfg = cfg.updated({"disparity": {"region": "frame"}})
+    with build_pipeline(cfg, sim_source) as win, build_pipeline(frame_cfg, sim_source) as whole:
+        a, b = win(good_frame), whole(good_frame)
+    m = a.vessel_mask
+    np.testing.assert_array_equal(m, b.vessel_mask)
+    same = np.isclose(a.disparity_px[m], b.disparity_px[m], atol=1e-6, equal_nan=True)
+    assert same.mean() > 0.999, f"{(~same).sum()} of {m.sum()} mask pixels differ"
+    dc = cfg.disparity
+    rows, cols = vessel_window(m, margin=dc.region_margin, search=dc.min_disparity + dc.num_disparities)
+    outside = np.ones(m.shape, bool)
+    outside[rows, cols] = False
+    assert outside.any() and np.isnan(a.disparity_px[outside]).all()
+    assert (rows.stop - rows.start) * (cols.stop - cols.start) < 0.8 * m.size
+    assert abs(a.psm2.distance_m - b.psm2.distance_m) < 5e-4
+
+
+def test_failed_segmentation_skips_matching(cfg, sim_source, good_frame, monkeypatch):
+    """No mask, nothing to reproject: the frame says why (STAGE_ERROR + message) and no disparity is computed."""
+    pipe = build_pipeline(cfg, sim_source)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("segmenter exploded")
+
+    monkeypatch.setattr(pipe.segmenter, "__call__", broken, raising=False)
+    monkeypatch.setattr(pipe, "segmenter", broken)
+    r = pipe(good_frame)
+    assert r.status & Status.STAGE_ERROR and r.disparity_px is None and r.vessel_cloud_ecm is None
+    assert any("segmenter exploded" in m for m in r.messages)
+    assert r.overlay_left is not None  # the overlay still shows (gauges from the last registration / NO DATA)
+    pipe.close()

@@ -190,3 +190,34 @@ class TestMotorcycle:
     def test_wls_is_denser_and_has_fewer_bad_pixels(self, motorcycle_scores):
         assert motorcycle_scores["sgbm_wls"]["density"] > motorcycle_scores["sgbm"]["density"]
         assert motorcycle_scores["sgbm_wls"]["bad_2"] < motorcycle_scores["sgbm"]["bad_2"]
+
+
+class TestVesselWindow:
+    """``vessel_window``: the mask's bounding box + margin, + the search range to the left, clamped."""
+
+    def test_empty_mask_has_no_window(self):
+        from pipeline.perception.disparity import vessel_window
+
+        assert vessel_window(np.zeros((20, 30), bool), margin=2, search=4) is None
+
+    def test_box_margin_and_search_by_hand(self):
+        from pipeline.perception.disparity import vessel_window
+
+        m = np.zeros((100, 200), bool)
+        m[40:51, 120:141] = True  # rows 40..50, cols 120..140
+        rows, cols = vessel_window(m, margin=5, search=48)
+        assert (rows.start, rows.stop) == (35, 56)
+        assert (cols.start, cols.stop) == (120 - 5 - 48, 141 + 5)
+
+    def test_clamped_to_the_image_and_at_least_search_plus_16_wide(self):
+        from pipeline.perception.disparity import vessel_window
+
+        m = np.zeros((50, 200), bool)
+        m[0, 2] = True
+        rows, cols = vessel_window(m, margin=3, search=48)
+        assert rows == slice(0, 4)
+        assert cols.start == 0 and cols.stop - cols.start == 48 + 16
+        m = np.zeros((50, 60), bool)
+        m[10, 59] = True
+        rows, cols = vessel_window(m, margin=3, search=48)
+        assert (cols.start, cols.stop) == (0, 60)  # the image is narrower than the minimum: all of it

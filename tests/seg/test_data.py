@@ -58,6 +58,19 @@ class TestNormalise:
         g = normalise(s.image, "green_clahe", s.fov)
         assert g.shape == (1, 64, 96)
 
+    def test_fast_path_equals_numpy_statistics(self):
+        """Without a FOV the live path uses OpenCV's mean/std; it must equal numpy's population statistics
+        (+1 grey level), channel by channel, which the FOV path computes."""
+        rng = np.random.default_rng(3)
+        img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+        fast = normalise(img, "bgr_standardise")
+        x = img.astype(np.float64).transpose(2, 0, 1)
+        ref = (x - x.mean(axis=(1, 2), keepdims=True)) / (x.std(axis=(1, 2), keepdims=True) + 1.0)
+        np.testing.assert_allclose(fast, ref, atol=2e-5)
+        np.testing.assert_allclose(fast, normalise(img, "bgr_standardise", np.ones((37, 53), bool)), atol=2e-5)
+        flat = normalise(np.full((4, 5, 3), 77, np.uint8), "bgr_standardise")
+        assert np.all(flat == 0)
+
     def test_exposure_invariance(self):
         s = synthetic_sample(0)
         dark = (s.image.astype(np.float32) * 0.6).astype(np.uint8)

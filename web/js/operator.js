@@ -71,12 +71,46 @@ if (cfg.auth_required && !getToken()) $("card-token").classList.remove("hidden")
 function sceneUrl() {
   const mode = new URLSearchParams(location.search).get("scene");
   const other = { "127.0.0.1": "localhost", localhost: "127.0.0.1", "[::1]": "127.0.0.1" }[location.hostname];
-  if (mode === "same" || !other) return "/viser/";
-  return `${location.protocol}//${other}${location.port ? `:${location.port}` : ""}/viser/`;
+  const query = sceneDpr ? `?fixedDpr=${sceneDpr}` : "";
+  if (mode === "same" || !other) return `/viser/${query}`;
+  return `${location.protocol}//${other}${location.port ? `:${location.port}` : ""}/viser/${query}`;
 }
-const sceneMode = new URLSearchParams(location.search).get("scene");
-if (cfg.viser && sceneMode !== "off") $("scene").src = sceneUrl();
-else put("scene-box", `<div class="hint" style="padding:12px">3D scene ${cfg.viser ? "hidden (?scene=off)" : "not running"}</div>`, true);
+// Without a GPU the browser renders WebGL in software (SwiftShader, llvmpipe). viser then renders each scene
+// update for a quarter second at full rate, so a scene that changes every frame costs 1.5 of a 2-core
+// machine's cores (measured in headless Chromium: 1.6 cores at 20 updates/s, 0.6 at 1/s) - taken from the
+// overlay stream and the gauges, the safety display. So with software WebGL the 3D view starts paused
+// ("Show 3D view" loads it, at half the pixel ratio); with a GPU it is live. ?scene=on loads it regardless,
+// ?scene=off leaves it out, ?scene_dpr=X sets viser's pixel ratio.
+function softwareWebgl() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl");
+    if (!gl) return true;
+    const info = gl.getExtension("WEBGL_debug_renderer_info");
+    const renderer = info ? gl.getParameter(info.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER);
+    gl.getExtension("WEBGL_lose_context")?.loseContext();
+    return /swiftshader|llvmpipe|softpipe|software/i.test(String(renderer));
+  } catch {
+    return true;
+  }
+}
+const sceneMode = new URLSearchParams(location.search).get("scene") ?? "auto";
+const software = softwareWebgl();
+const sceneDprParam = parseFloat(new URLSearchParams(location.search).get("scene_dpr"));
+const sceneDpr = Number.isFinite(sceneDprParam) && sceneDprParam > 0 ? sceneDprParam : software ? 0.5 : null;
+let sceneLoaded = false;
+function loadScene() {
+  put("scene-box", `<iframe id="scene" title="3D scene" src="about:blank"></iframe>`, true);
+  $("scene").src = sceneUrl();
+  sceneLoaded = true;
+}
+if (!cfg.viser) put("scene-box", `<div class="hint" style="padding:12px">3D scene not running</div>`, true);
+else if (sceneMode === "off") put("scene-box", `<div class="hint" style="padding:12px">3D scene hidden (?scene=off)</div>`, true);
+else if (sceneMode === "auto" && software) {
+  put("scene-box", `<div class="hint" style="padding:12px" id="scene-paused">3D view paused: this browser renders
+    WebGL in software (no GPU), which would take the CPU the overlay and gauges need.
+    <button id="scene-show" type="button">Show 3D view</button></div>`, true);
+  $("scene-show").addEventListener("click", loadScene);
+} else loadScene();
 
 const canvases = { left: $("canvas-left"), right: $("canvas-right") };
 const video = new VideoStream("/ws/video?streams=overlay_left,overlay_right", { canvasFor: (side) => canvases[side] }).start();
@@ -88,7 +122,7 @@ let sceneReloads = 0;
 function onTelemetry(msg) {
   if (msg.type !== "hello") return;
   hellos += 1;
-  if (hellos > 1 && cfg.viser && sceneMode !== "off") {
+  if (hellos > 1 && sceneLoaded) {
     sceneReloads += 1;
     $("scene").src = sceneUrl();
   }
@@ -280,6 +314,15 @@ window.safearStats = {
   },
   get sceneReloads() {
     return sceneReloads;
+  },
+  /** "live" (iframe loaded), "paused" (software WebGL, waiting for "Show 3D view"), "off" or "absent". */
+  get scene() {
+    if (sceneLoaded) return "live";
+    if (!cfg.viser) return "absent";
+    return sceneMode === "off" ? "off" : "paused";
+  },
+  get softwareWebgl() {
+    return software;
   },
   reset() {
     video.resetStats();
