@@ -234,19 +234,19 @@ class Pipeline:
         it = iter(frames)
         self._streaming = True
         try:
+            def read_and_perceive() -> Perceived | None:
+                # The source is read on the front thread too, so reading frame n + 1 also overlaps frame n.
+                frame = next(it, None)
+                return None if frame is None else self.perceive(frame)
+
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-perceive") as front:
-                first = next(it, None)
-                if first is None:
-                    return
-                pending = front.submit(self.perceive, first)
+                pending = front.submit(read_and_perceive)
                 while True:
                     perceived = pending.result()
-                    upcoming = next(it, None)
-                    if upcoming is not None:
-                        pending = front.submit(self.perceive, upcoming)
-                    yield self.finish(perceived)
-                    if upcoming is None:
+                    if perceived is None:
                         return
+                    pending = front.submit(read_and_perceive)
+                    yield self.finish(perceived)
         finally:
             self._streaming = False
 

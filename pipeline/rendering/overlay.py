@@ -119,13 +119,16 @@ def rasterize_fragments(
     x = uv[faces, 0]                                           # (F, 3) px
     y = uv[faces, 1]
     z = depth[faces]
-    area = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
-    ymin = np.ceil(y.min(axis=1))
-    ymax = np.floor(y.max(axis=1))
+    # Reductions over the 3 vertices are written out: numpy's axis=1 reductions of (F, 3) arrays cost ~10x more.
+    x0, x1, x2, y0, y1, y2 = x[:, 0], x[:, 1], x[:, 2], y[:, 0], y[:, 1], y[:, 2]
+    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    ymin = np.ceil(np.minimum(np.minimum(y0, y1), y2))
+    ymax = np.floor(np.maximum(np.maximum(y0, y1), y2))
     with np.errstate(invalid="ignore"):
         ok = (
-            np.all(z > near_m, axis=1) & np.isfinite(area) & (np.abs(area) > 1e-12)
-            & (ymax >= 0) & (ymin <= h - 1) & (x.max(axis=1) >= 0) & (x.min(axis=1) <= w - 1)
+            (z[:, 0] > near_m) & (z[:, 1] > near_m) & (z[:, 2] > near_m) & np.isfinite(area)
+            & (np.abs(area) > 1e-12) & (ymax >= 0) & (ymin <= h - 1)
+            & (np.maximum(np.maximum(x0, x1), x2) >= 0) & (np.minimum(np.minimum(x0, x1), x2) <= w - 1)
         )
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
@@ -150,13 +153,15 @@ def rasterize_fragments(
     row = (r0[tri] + (np.arange(len(tri)) - np.repeat(np.cumsum(nrows) - nrows, nrows))).astype(np.float64)
     xl = np.full(len(tri), np.inf)
     xr = np.full(len(tri), -np.inf)
+    xs = [x[:, 0][tri], x[:, 1][tri], x[:, 2][tri]]               # per (triangle, row) vertex columns
+    ys = [y[:, 0][tri], y[:, 1][tri], y[:, 2][tri]]
     for i, j in ((0, 1), (1, 2), (2, 0)):
-        ya, yb, xa, xb = y[tri, i], y[tri, j], x[tri, i], x[tri, j]
+        ya, yb, xa, xb = ys[i], ys[j], xs[i], xs[j]
         dy = yb - ya
         hit = ((row - ya) * (row - yb) <= 0.0) & (dy != 0.0)
         xc = xa + (row - ya) * (xb - xa) / np.where(hit, dy, 1.0)
-        xl = np.where(hit, np.minimum(xl, xc), xl)
-        xr = np.where(hit, np.maximum(xr, xc), xr)
+        np.minimum(xl, xc, out=xl, where=hit)
+        np.maximum(xr, xc, out=xr, where=hit)
     with np.errstate(invalid="ignore"):
         c_start = np.clip(np.ceil(xl), 0, w)
         c_end = np.clip(np.floor(xr), -1, w - 1)
@@ -257,7 +262,8 @@ class OverlayRenderer:
                            self.K[1, 1] * verts[:, 1] / zs + self.K[1, 2]], axis=1)
         pix, local = rasterize_fragments(uv, z, self.model.faces[front], self.size)
         face = front[local].astype(np.int32)
-        dist = np.linalg.norm(cents[front], axis=1)
+        cf = cents[front]
+        dist = np.sqrt(np.einsum("ij,ij->i", cf, cf))
         cos = np.clip(-facing[front] / np.where(dist > 0, dist, 1.0), 0.0, 1.0)
         shade = (0.3 + 0.7 * cos)[local]                             # head-light Lambert + ambient, per face
         return pix, face, shade
