@@ -24,6 +24,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -227,9 +228,9 @@ class Pipeline:
         """All seven stages of one frame (never raises on bad input)."""
         return self.finish(self.perceive(frame))
 
-    def stream(self, frames: Iterable[StereoFrame]) -> Iterator[FrameResult]:
-        """Results of ``frames`` in order, stages 1-4 of frame n + 1 overlapping stages 5-7 of frame n (on one
-        extra thread). Stages 1-4 keep no state between frames, so every result equals ``self(frame)``'s; only
+    def stream(self, frames: Iterable[StereoFrame], *, lookahead: int = 2) -> Iterator[FrameResult]:
+        """Results of ``frames`` in order, stages 1-4 of the next frames (up to ``lookahead`` ahead, on one extra
+        thread that also reads ``frames``) overlapping stages 5-7 of this one. Stages 1-4 keep no state between frames, so every result equals ``self(frame)``'s; only
         the throughput changes (measured at 960x540 input on 2 cores: see ``safear bench``'s ``pipelined``)."""
         it = iter(frames)
         self._streaming = True
@@ -240,12 +241,14 @@ class Pipeline:
                 return None if frame is None else self.perceive(frame)
 
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-perceive") as front:
-                pending = front.submit(read_and_perceive)
+                # Up to ``lookahead`` frames perceived ahead: a slow finish (the first frame's global
+                # registration, say) does not stall the front thread, nor a slow perceive the back.
+                pending = deque(front.submit(read_and_perceive) for _ in range(max(1, lookahead)))
                 while True:
-                    perceived = pending.result()
+                    perceived = pending.popleft().result()
                     if perceived is None:
                         return
-                    pending = front.submit(read_and_perceive)
+                    pending.append(front.submit(read_and_perceive))
                     yield self.finish(perceived)
         finally:
             self._streaming = False
