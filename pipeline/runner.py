@@ -52,6 +52,9 @@ from pipeline.types import (
     StereoFrame,
 )
 
+_INPUT_MISSING = Status.STALE | Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT
+"""Flags under which the overlay shows NO DATA: its inputs are old or absent."""
+
 STAGES = ("preprocess", "disparity", "segmentation", "reconstruction", "registration", "distance", "rendering")
 
 
@@ -184,26 +187,28 @@ class Pipeline:
         # only ones reprojected, once the mask is known; its time still counts as disparity.
         return hasattr(self.disparity, "match") and hasattr(self.disparity, "refine")
 
-    def _frame_concurrent(self, frame, rect_left, rect_right, timer, guarded):
+    def _frame_concurrent(self, per: Perceived):
         """Disparity of the whole frame on this thread while the worker segments: (mask, disparity, error)."""
+        frame, rect_left, rect_right, guarded = per.frame, per.rect_left, per.rect_right, per.guarded
         pool = self._worker()
         pending = pool.submit(self._segment, frame, rect_left) if pool is not None else None
         deferred = self._deferred_refine()
         match = self.disparity.match if deferred else self.disparity
         disparity = guarded("disparity", lambda: match(rect_left, rect_right))
         mask, seg_ms, seg_error = pending.result() if pending is not None else self._segment(frame, rect_left)
-        timer.ms["segmentation"] = seg_ms
+        per.timer.ms["segmentation"] = seg_ms
         if deferred and disparity is not None:
             raw = disparity
             disparity = guarded("disparity", lambda: self.disparity.refine(raw, rect_left, rect_right, mask))
         return mask, disparity, seg_error
 
-    def _vessel_first(self, frame, rect_left, rect_right, timer, guarded):
+    def _vessel_first(self, per: Perceived):
         """Segment, then match only the vessel's window (``vessel_window``): (mask, disparity, error).
 
         No mask (segmentation failed or found nothing): no matching either - nothing would be reprojected."""
-        mask, seg_ms, seg_error = self._segment(frame, rect_left)
-        timer.ms["segmentation"] = seg_ms
+        rect_left, rect_right = per.rect_left, per.rect_right
+        mask, seg_ms, seg_error = self._segment(per.frame, rect_left)
+        per.timer.ms["segmentation"] = seg_ms
         dc = self.cfg.disparity
         window = None if mask is None else vessel_window(
             mask, margin=dc.region_margin, search=dc.min_disparity + dc.num_disparities)
@@ -222,7 +227,7 @@ class Pipeline:
             full[rows, cols] = d
             return full
 
-        return mask, guarded("disparity", run), seg_error
+        return mask, per.guarded("disparity", run), seg_error
 
     def __call__(self, frame: StereoFrame) -> FrameResult:
         """All seven stages of one frame (never raises on bad input)."""
@@ -230,8 +235,10 @@ class Pipeline:
 
     def stream(self, frames: Iterable[StereoFrame], *, lookahead: int = 2) -> Iterator[FrameResult]:
         """Results of ``frames`` in order, stages 1-4 of the next frames (up to ``lookahead`` ahead, on one extra
-        thread that also reads ``frames``) overlapping stages 5-7 of this one. Stages 1-4 keep no state between frames, so every result equals ``self(frame)``'s; only
-        the throughput changes (measured at 960x540 input on 2 cores: see ``safear bench``'s ``pipelined``)."""
+        thread that also reads ``frames``) overlapping stages 5-7 of this one. Stages 1-4 keep no state between
+        frames, so every result equals ``self(frame)``'s; only the throughput changes (``safear bench``'s
+        ``pipelined`` column). For finite sources (replay, evaluation): closing the stream early waits for the
+        frames already being perceived."""
         it = iter(frames)
         self._streaming = True
         try:
@@ -282,12 +289,8 @@ class Pipeline:
 
         # 2-4. disparity, segmentation, masked reprojection
         if per.rect_left is not None:
-            rect_left = per.rect_left
-            if self.cfg.disparity.region == "vessel":
-                per.mask, per.disparity, seg_error = self._vessel_first(frame, rect_left, per.rect_right, timer, guarded)
-            else:
-                per.mask, per.disparity, seg_error = self._frame_concurrent(frame, rect_left, per.rect_right, timer,
-                                                                            guarded)
+            stages = self._vessel_first if self.cfg.disparity.region == "vessel" else self._frame_concurrent
+            per.mask, per.disparity, seg_error = stages(per)
             if seg_error is not None:
                 per.status |= Status.STAGE_ERROR
                 per.messages.append(seg_error)
@@ -366,7 +369,7 @@ class Pipeline:
                         left_img, right_img,
                         T_ecm_preop=reg.T_ecm_preop if self._tracking_ok or reg.mode == "lost" else None,
                         psm1=psm1, psm2=psm2,
-                        stale=bool(per.status & (Status.STALE | Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT)),
+                        stale=bool(per.status & _INPUT_MISSING),
                         status=per.status,
                         executor=self._worker(),
                     ),

@@ -391,7 +391,8 @@ def test_page_survives_server_restart(browser, console_cfg, browser_static):
 @pytest.mark.slow
 def test_real_pipeline_console(browser, console_cfg, browser_static):
     """The acceptance measurement: the real pipeline on the simulated source, 1 and then 4 browser clients.
-    Prints FPS and capture-to-display latency (and the load average); saves console.png and surgeon.png.
+    Prints FPS and capture-to-display latency (and the load average); saves console.png (default page),
+    console_3d.png (3D view forced on) and surgeon.png.
     Asserts the acceptance bar with SAFEAR_QUIET_MACHINE=1, else only that frames keep coming in order."""
     try:
         from pipeline.runner import build_pipeline  # noqa: F401
@@ -437,6 +438,7 @@ def test_real_pipeline_console(browser, console_cfg, browser_static):
               f"sim fetch {engine['fetch_ms']} ms, dropped {engine['dropped']}; {load_text()}")
         _capacity("real pipeline, 1 client", snap, engine["frames"] - frames0)
         _report("real pipeline, 1 client (operator, default page: 3D paused)", snap, (min_fps, max_p95))
+        page.screenshot(path=str(ARTIFACTS / "console.png"))
         assert snap["video"]["seqErrors"] == 0 and math.isfinite(snap["latency"]["p95"])
         assert snap["window_fps"] >= min_fps and snap["latency"]["p95"] <= max_p95
 
@@ -449,7 +451,7 @@ def test_real_pipeline_console(browser, console_cfg, browser_static):
                     snap3d, (min_fps, max_p95))
             _hide_scene_notices(forced, panel=False)
             forced.wait_for_timeout(500)
-            forced.screenshot(path=str(ARTIFACTS / "console.png"))
+            forced.screenshot(path=str(ARTIFACTS / "console_3d.png"))
             assert snap3d["video"]["seqErrors"] == 0
         finally:
             forced.close()
