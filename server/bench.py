@@ -30,6 +30,8 @@ PAPER_OVERRIDES: dict[str, Any] = {
     "disparity": {"region": "frame"},
 }
 WARMUP_FRAMES = 5
+LEARNED = "sgbm_net"
+"""Column of the default configuration with ``[disparity] method = "sgbm_net"`` (pipeline/stereo/refine.py)."""
 
 
 def _measure(
@@ -91,13 +93,15 @@ def _measure_stream(cfg: SafeARConfig, source: SimSource, frames: list, *, progr
     }
 
 
-def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None, progress: bool = True) -> dict[str, Any]:
+def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None, progress: bool = True,
+              learned: bool = True) -> dict[str, Any]:
     """Pre-render ``frames`` simulated frames, then time the configurations over them.
 
     ``default``: SafeAR's configuration (segmentation and the right eye on a worker thread);
     ``default_sequential``: the same stages one after another (what the concurrency buys);
     ``paper``: the paper-faithful configuration (``PAPER_OVERRIDES``, sequential);
-    ``pipelined``: the default configuration through ``Pipeline.stream`` (frame-level overlap).
+    ``pipelined``: the default configuration through ``Pipeline.stream`` (frame-level overlap);
+    ``sgbm_net`` (``learned``): the default with the learned stereo method, so both disparity stages show.
     """
     if frames <= WARMUP_FRAMES:
         raise ValueError(f"bench needs more than {WARMUP_FRAMES} frames")
@@ -108,6 +112,7 @@ def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None
             "default": (cfg, True),
             "default_sequential": (cfg, False),
             "paper": (cfg.updated(PAPER_OVERRIDES), False),
+            **({LEARNED: (cfg.updated({"disparity": {"method": "sgbm_net"}}), True)} if learned else {}),
         },
         source, rendered, progress=progress,
     )
@@ -120,6 +125,7 @@ def run_bench(cfg: SafeARConfig, *, frames: int = 60, scale: float | None = None
         "paper": paper,
         "default_sequential": measured["default_sequential"],
         "pipelined": measured["pipelined"],
+        **({LEARNED: measured[LEARNED]} if LEARNED in measured else {}),
         "ratio": default["fps"] / paper["fps"] if paper["fps"] > 0 else float("nan"),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "work_size": [w, h],
@@ -155,6 +161,11 @@ def format_bench(report: dict[str, Any]) -> str:
     lines.append(f"{'FPS':<46}{d['fps']:>16.2f}{q['fps']:>16.2f}{p['fps']:>16.2f}")
     if "pipelined" in report:
         lines.append(f"{'FPS, default pipelined (Pipeline.stream)':<46}{report['pipelined']['fps']:>16.2f}")
+    if LEARNED in report:
+        n = report[LEARNED]
+        lines.append(f"{'default with the learned stereo (sgbm_net):':<46}disparity {n['stage_ms']['disparity']:.2f} ms "
+                     f"(SGBM {d['stage_ms']['disparity']:.2f}), total {n['stage_ms']['total']:.2f} ms, "
+                     f"{n['fps']:.2f} FPS")
     lines.append(f"ratio default/paper: {report['ratio']:.2f}x   peak RSS {report['peak_rss_mb']:.0f} MB")
     if "load_average" in report:
         lines.append("load average (1, 5, 15 min): " + " ".join(f"{x:.2f}" for x in report["load_average"]))

@@ -179,10 +179,13 @@ def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim", type=Path, action="append", default=[], help="simulator export to add (repeatable)")
     for name, typ in (("seed", int), ("synth-pairs", int), ("val-pairs", int), ("sim-frames", int),
                       ("steps", int), ("batch", int), ("num-disparities", int), ("crop", int), ("lr", float), ("width", int),
-                      ("stem", int), ("pool", int), ("loss-clip", float), ("valid-limit", float), ("threads", int), ("max-minutes", float)):
+                      ("stem", int), ("pool", int), ("loss-clip", float), ("valid-limit", float), ("threads", int),
+                      ("max-minutes", float), ("smooth-radius", int), ("smooth-eps", float)):
         p.add_argument(f"--{name}", type=typ, default=None)
     p.add_argument("--residual-everywhere", dest="holes_only", action="store_false", default=None,
                    help="let the network correct SGBM's own pixels too (default: holes only)")
+    p.add_argument("--smooth-gate", dest="smooth_gate", action="store_true", default=None,
+                   help="learn a per-pixel gate between SGBM's pixels and their edge-aware smoothing")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_stereo_train)
 

@@ -1,32 +1,35 @@
 """The learned stereo method ``sgbm_net``: tuned SGBM, a background hole fill, then a small convolutional
-network that predicts a residual correction of the filled map (by default only inside SGBM's holes).
+network that decides, per pixel, how much edge-aware smoothing SGBM's own pixels get and repairs SGBM's holes.
 
-Why this design (and not a full cost-volume network): the machine trains on 2 shared CPU cores for ~30 min and
-the stage must run in a few tens of ms at 640x360 on one core, with no pretrained weights. SGBM already gives an
-accurate sub-pixel disparity where it has one; its weaknesses are holes (occlusions, weak texture, the left
-border) and streaky outliers in weak texture. The network sees where those are and learns, from synthetic
-scenes with exact truth, how to repair them.
+Why this design (and not a full cost-volume network): the machine trains on 2 CPU cores in minutes and the
+stage must run in a few tens of ms at 640x360 on one core, with no pretrained weights. SGBM already gives a
+good sub-pixel disparity where it has one; its weaknesses are holes (occlusions, weak texture, the borders) and
+noise and bias on small curved, shiny structures (the vessel: -0.24 px, half of it from view-dependent
+highlights). Smoothing guided by the image lowers that error but blurs depth edges; the network learns, from
+synthetic scenes with exact truth, where to smooth and how to fill.
 
 Per frame (``LearnedDisparity.__call__``), at the input resolution (h, w):
 
-1. ``d0`` = SGBM (the ``[disparity]`` settings, sub-pixel refined), NaN where invalid;
+1. ``d0`` = SGBM (the ``[disparity]`` settings, sub-pixel refined), NaN where invalid or zero (``sgbm_base``);
 2. ``d_fill`` = ``fill_holes(d0)``: each missing pixel takes the smaller (background) of the nearest valid
    disparities to its left and right on its row (the classic occlusion fill);
-3. features, full resolution: standardised left grey image, ``d_fill / 32``, SGBM validity, and the photometric
-   error |left - right warped by d_fill| (standardised grey); average-pooled by ``pool`` (4) to (h/4, w/4);
-4. ``RefineNet`` (below) at (h/4, w/4) -> residual ``r`` (px), bilinearly up-sampled;
-5. ``d = d_fill + r`` where SGBM had no answer; on SGBM's own pixels ``d = d0`` (``holes_only``, the committed
-   weights) or ``d0 + L tanh(r / L)`` (``valid_limit`` L px); dense (every pixel has an estimate).
+3. ``d_smooth`` = ``smooth_disparity(left grey, d_fill)`` (guided filter; ``smooth_gate`` networks);
+4. features, full resolution: standardised left grey image, ``d_fill / 32``, SGBM validity, the photometric
+   error |left - right warped by d_fill| (standardised grey) and ``d_smooth - d_fill``; average-pooled by
+   ``pool`` (8 for the committed weights);
+5. ``RefineNet`` (below) at 1/pool -> residual ``r`` (px) and gate logit, bilinearly up-sampled;
+6. on SGBM's own pixels ``d = d_fill + sigmoid(gate) (d_smooth - d_fill)``; in its holes ``d = d_fill + r``;
+   dense (every pixel has an estimate). Older variants (no gate): ``d = d0`` (``holes_only``) or
+   ``d0 + L tanh(r / L)`` (``valid_limit`` L px) on SGBM's pixels.
 
-(A first version gated the residual with a learned sigmoid; in training the gate saturated closed within the
-first steps and the network learned nothing, so the residual is now ungated and the head starts at zero: the
-untrained network is exactly ``sgbm_fill``.)
+(A first version gated the *residual* with a learned sigmoid; the gate saturated closed within the first steps
+and the network learned nothing. The residual is ungated and the head starts at zero: an untrained gate
+network takes half the smoothing, an untrained gate-less one is exactly ``sgbm_fill``.)
 
-``RefineNet``: conv 3x3 (4 -> stem) at 1/4 resolution; stride-2 conv to ``width`` channels at 1/8; four
-residual dilated 3x3 convs (dilation 1, 2, 4, 8: ~240 px receptive field at full resolution, enough to bridge
-SGBM's holes); up-sampled and concatenated with the 1/4-resolution stem features; conv 3x3 (-> stem), conv 3x3
-(-> 1). ReLU everywhere but the output, which has no activation; ``r`` is scaled by ``RESIDUAL_SCALE`` px.
-About 0.17 GMAC at 640x360.
+``RefineNet``: conv 3x3 (4 or 5 -> stem) at 1/pool; stride-2 conv to ``width`` channels; four residual dilated
+3x3 convs (dilation 1, 2, 4, 8); up-sampled and concatenated with the stem features; conv 3x3 (-> stem), conv
+3x3 (-> 1 or 2). ReLU everywhere but the output; ``r`` is scaled by ``RESIDUAL_SCALE`` px. On the CPU the
+full-resolution steps run in OpenCV (``refine_cpu``), the network in torch.
 """
 
 from __future__ import annotations
@@ -41,6 +44,8 @@ DISP_SCALE = 32.0
 """Disparity features are divided by this, px."""
 RESIDUAL_SCALE = 4.0
 """The network's residual output is multiplied by this, px."""
+SMOOTH_SCALE = 1.0
+"""The smoothing-gate feature (filtered - filled disparity) is divided by this, px."""
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "sgbm_refine.pt"
 CHECKPOINT_VERSION = 2
 
@@ -72,6 +77,24 @@ def fill_holes(disparity: np.ndarray) -> np.ndarray:
     return out
 
 
+def sgbm_base(sgbm: SgbmDisparity, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """SGBM's map as the learned method starts from it: a zero disparity (SGBM's value at the right image
+    border and in textureless far regions: infinitely far, never the answer in a bounded scene) counts as a
+    hole, so that neither the fill nor the smoothing spreads it (it made single pixels 20 m deep)."""
+    d0 = sgbm(left, right)
+    d0[d0 <= 0] = np.nan
+    return d0
+
+
+def smooth_disparity(grey_left: np.ndarray, d_fill: np.ndarray, *, radius: int = 4, eps: float = 16.0) -> np.ndarray:
+    """Edge-aware smoothing of a dense disparity map: the guided filter (``cv2.ximgproc.guidedFilter``) with the
+    left grey image as guide. ``eps`` is in grey levels squared (16: edges of a few grey levels are kept).
+    The ``smooth_gate`` network decides per pixel how much of it to take."""
+    import cv2
+
+    return cv2.ximgproc.guidedFilter(grey_left, np.ascontiguousarray(d_fill, np.float32), int(radius), float(eps))
+
+
 def _torch():
     import torch
 
@@ -79,9 +102,11 @@ def _torch():
 
 
 def build_net(*, width: int = 24, stem: int = 12, pool: int = 4, holes_only: bool = True,
-              valid_limit: float = 0.0):
+              valid_limit: float = 0.0, smooth_gate: bool = False, smooth_radius: int = 4,
+              smooth_eps: float = 16.0):
     """The ``RefineNet`` module (see the module docstring); input (B, 4, h/pool, w/pool), output
-    (B, 1, h/pool, w/pool), the residual / ``RESIDUAL_SCALE``; zero-initialised head. ``pool``: the input features' down-sampling factor (an attribute of the module)."""
+    (B, 1, h/pool, w/pool), the residual / ``RESIDUAL_SCALE`` (with ``smooth_gate`` a second channel: the logit
+    of the smoothing gate, 0 = half way at the start); zero-initialised head. ``pool``: the input features' down-sampling factor (an attribute of the module)."""
     torch = _torch()
     nn = torch.nn
 
@@ -91,11 +116,13 @@ def build_net(*, width: int = 24, stem: int = 12, pool: int = 4, holes_only: boo
             self.pool = int(pool)
             self.holes_only = bool(holes_only)
             self.valid_limit = float(valid_limit)
-            self.stem = nn.Conv2d(4, stem, 3, padding=1)
+            self.smooth_gate = bool(smooth_gate)
+            self.smooth_radius, self.smooth_eps = int(smooth_radius), float(smooth_eps)
+            self.stem = nn.Conv2d(5 if smooth_gate else 4, stem, 3, padding=1)
             self.down = nn.Conv2d(stem, width, 3, stride=2, padding=1)
             self.blocks = nn.ModuleList(nn.Conv2d(width, width, 3, padding=d, dilation=d) for d in (1, 2, 4, 8))
             self.merge = nn.Conv2d(width + stem, stem, 3, padding=1)
-            self.head = nn.Conv2d(stem, 1, 3, padding=1)
+            self.head = nn.Conv2d(stem, 2 if smooth_gate else 1, 3, padding=1)
             # start as the identity (output = the filled SGBM map): a zero residual
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)
@@ -134,7 +161,7 @@ def warp_right(right, disparity):
                                            padding_mode="border", align_corners=True)
 
 
-def refine_forward(net, grey_l, grey_r, d_fill, valid):
+def refine_forward(net, grey_l, grey_r, d_fill, valid, d_smooth=None):
     """Differentiable steps 3-5 of the module docstring.
 
     Args:
@@ -142,6 +169,9 @@ def refine_forward(net, grey_l, grey_r, d_fill, valid):
         grey_l, grey_r: (B, 1, h, w) float tensors, 0..1 grey images (h, w even).
         d_fill: (B, 1, h, w) filled SGBM disparity, px.
         valid: (B, 1, h, w) float 0/1, SGBM validity.
+        d_smooth: (B, 1, h, w) ``smooth_disparity`` of ``d_fill``, px (needed by ``smooth_gate`` networks):
+            on SGBM's own pixels the output is ``d_fill + a (d_smooth - d_fill)`` with the learned gate
+            ``a = sigmoid(logit)`` in [0, 1] - the network decides where smoothing helps.
     Returns:
         (B, 1, h, w) refined disparity, px.
     """
@@ -150,13 +180,22 @@ def refine_forward(net, grey_l, grey_r, d_fill, valid):
     _, _, h, w = grey_l.shape
     gl, gr = _standardise(grey_l), _standardise(grey_r)
     err = torch.abs(gl - warp_right(gr, d_fill))
-    feats = torch.cat([gl, d_fill / DISP_SCALE, valid, err], 1)
+    parts = [gl, d_fill / DISP_SCALE, valid, err]
+    if net.smooth_gate:
+        if d_smooth is None:
+            raise ValueError("a smooth_gate network needs d_smooth (smooth_disparity of d_fill)")
+        parts.append((d_smooth - d_fill) / SMOOTH_SCALE)
+    feats = torch.cat(parts, 1)
     k = net.pool
     ph, pw = (-h) % k, (-w) % k  # pad to a multiple of the pooling factor (replicated edge)
     if ph or pw:
         feats = F.pad(feats, (0, pw, 0, ph), mode="replicate")
     out = net(F.avg_pool2d(feats, k))
     out = F.interpolate(out, size=(h + ph, w + pw), mode="bilinear", align_corners=False)[..., :h, :w]
+    if net.smooth_gate:
+        r = out[:, :1] * RESIDUAL_SCALE
+        gate = torch.sigmoid(out[:, 1:2])
+        return d_fill + valid * gate * (d_smooth - d_fill) + (1.0 - valid) * r
     r = out * RESIDUAL_SCALE
     if net.holes_only:
         r = r * (1.0 - valid)
@@ -164,6 +203,63 @@ def refine_forward(net, grey_l, grey_r, d_fill, valid):
         lim = net.valid_limit
         r = r * (1.0 - valid) + valid * lim * torch.tanh(r / lim)
     return d_fill + r
+
+
+def refine_cpu(net, grey_l: np.ndarray, grey_r: np.ndarray, d_fill: np.ndarray, valid: np.ndarray,
+               d_smooth: np.ndarray | None = None) -> np.ndarray:
+    """``refine_forward`` for one image on the CPU with the full-resolution steps in OpenCV (the network alone
+    in torch): the same result to float precision (tested), ~5 ms less at 640x360. cv2.remap (bilinear,
+    replicated border) is ``grid_sample`` with ``align_corners=True``; an INTER_AREA resize by an integer
+    factor is ``avg_pool2d``; INTER_LINEAR up-sampling is ``interpolate(..., align_corners=False)``.
+
+    Args:
+        grey_l, grey_r: (h, w) uint8 grey images; d_fill: (h, w) float32 px; valid: (h, w) bool;
+        d_smooth: (h, w) float32 px (``smooth_gate`` networks).
+    Returns:
+        (h, w) float32 refined disparity, px.
+    """
+    import cv2
+
+    torch = _torch()
+    h, w = d_fill.shape
+
+    def standardise(g: np.ndarray) -> np.ndarray:
+        x = g.astype(np.float32) * np.float32(1 / 255)
+        mean, std = cv2.meanStdDev(x)
+        std_unbiased = float(std[0, 0]) * np.sqrt(x.size / max(x.size - 1, 1))  # torch.std is unbiased
+        return (x - np.float32(mean[0, 0])) / np.float32(max(std_unbiased, 1.0 / 255.0))
+
+    gl, gr = standardise(grey_l), standardise(grey_r)
+    map_x = np.arange(w, dtype=np.float32)[None, :] - d_fill
+    map_y = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    warped = cv2.remap(gr, map_x, np.ascontiguousarray(map_y), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    validf = valid.astype(np.float32)
+    parts = [gl, d_fill * np.float32(1 / DISP_SCALE), validf, np.abs(gl - warped)]
+    if net.smooth_gate:
+        if d_smooth is None:
+            raise ValueError("a smooth_gate network needs d_smooth (smooth_disparity of d_fill)")
+        parts.append((d_smooth - d_fill) * np.float32(1 / SMOOTH_SCALE))
+    k = net.pool
+    ph, pw = (-h) % k, (-w) % k
+    pooled = []
+    for a in parts:
+        if ph or pw:
+            a = cv2.copyMakeBorder(a, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+        pooled.append(cv2.resize(a, ((w + pw) // k, (h + ph) // k), interpolation=cv2.INTER_AREA))
+    with torch.inference_mode():
+        out = net(torch.from_numpy(np.stack(pooled)[None])).numpy()[0]
+    up = [cv2.resize(np.ascontiguousarray(o), (w + pw, h + ph), interpolation=cv2.INTER_LINEAR)[:h, :w] for o in out]
+    if net.smooth_gate:
+        r = up[0] * np.float32(RESIDUAL_SCALE)
+        gate = 1.0 / (1.0 + np.exp(-up[1]))
+        return np.where(valid, d_fill + gate * (d_smooth - d_fill), d_fill + r).astype(np.float32)
+    r = up[0] * np.float32(RESIDUAL_SCALE)
+    if net.holes_only:
+        return np.where(valid, d_fill, d_fill + r).astype(np.float32)
+    if net.valid_limit > 0:
+        lim = np.float32(net.valid_limit)
+        r = np.where(valid, lim * np.tanh(r / lim), r)
+    return (d_fill + r).astype(np.float32)
 
 
 def load_checkpoint(path: str | Path):
@@ -209,10 +305,16 @@ class LearnedDisparity:
         import cv2
 
         torch = _torch()
-        d0 = self.sgbm(rect_left, rect_right)
+        d0 = sgbm_base(self.sgbm, rect_left, rect_right)
         h, w = d0.shape
         grey = [im if im.ndim == 2 else cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (rect_left, rect_right)]
         d_fill = fill_holes(d0)
+
+        d_smooth = None
+        if self.net.smooth_gate:
+            d_smooth = smooth_disparity(grey[0], d_fill, radius=self.net.smooth_radius, eps=self.net.smooth_eps)
+        if self.device.type == "cpu":
+            return refine_cpu(self.net, grey[0], grey[1], d_fill, np.isfinite(d0), d_smooth)
 
         def t(a: np.ndarray, scale: float = 1.0):
             a = np.ascontiguousarray(a.astype(np.float32) * np.float32(scale))
@@ -220,7 +322,7 @@ class LearnedDisparity:
 
         with torch.inference_mode():
             out = refine_forward(self.net, t(grey[0], 1 / 255), t(grey[1], 1 / 255), t(d_fill),
-                                 t(np.isfinite(d0)))
+                                 t(np.isfinite(d0)), None if d_smooth is None else t(d_smooth))
         return out[0, 0].cpu().numpy().astype(np.float32)
 
 
@@ -233,4 +335,4 @@ class FilledSgbm:
         self.sgbm = SgbmDisparity(cfg.model_copy(update={"method": "sgbm"}))
 
     def __call__(self, rect_left: np.ndarray, rect_right: np.ndarray) -> np.ndarray:
-        return fill_holes(self.sgbm(rect_left, rect_right))
+        return fill_holes(sgbm_base(self.sgbm, rect_left, rect_right))

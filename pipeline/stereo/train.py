@@ -51,21 +51,29 @@ class StereoTrainConfig(BaseModel):
     """Apply the residual only where SGBM has no answer (SGBM's own pixels pass through unchanged)."""
     valid_limit: float = 0.0
     """With ``holes_only`` off: bound the correction of SGBM's own pixels to +- this, px (0 = unbounded)."""
+    smooth_gate: bool = False
+    """Learn a per-pixel gate between SGBM's own pixels and their edge-aware smoothing (``smooth_disparity``)."""
+    smooth_radius: int = 4
+    smooth_eps: float = 16.0
     loss_clip: float = 0.0
     """Truncate the per-pixel loss at this error, px (0 = no truncation)."""
     threads: int = 1
     max_minutes: float = 30.0
 
 
-def _prepare(left: np.ndarray, right: np.ndarray, gt: np.ndarray, sgbm: SgbmDisparity) -> dict[str, np.ndarray]:
+def _prepare(left: np.ndarray, right: np.ndarray, gt: np.ndarray, sgbm: SgbmDisparity,
+             smooth: tuple[int, float] | None = None) -> dict[str, np.ndarray]:
     import cv2
 
-    from pipeline.stereo.refine import fill_holes
+    from pipeline.stereo.refine import fill_holes, sgbm_base, smooth_disparity
 
-    d0 = sgbm(left, right)
+    d0 = sgbm_base(sgbm, left, right)
     grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (left, right)]
-    return {"gl": grey[0], "gr": grey[1], "d_fill": fill_holes(d0), "valid": np.isfinite(d0),
-            "gt": np.asarray(gt, np.float32)}
+    d_fill = fill_holes(d0)
+    item = {"gl": grey[0], "gr": grey[1], "d_fill": d_fill, "valid": np.isfinite(d0), "gt": np.asarray(gt, np.float32)}
+    if smooth is not None:
+        item["d_smooth"] = smooth_disparity(grey[0], d_fill, radius=smooth[0], eps=smooth[1])
+    return item
 
 
 def build_data(cfg: StereoTrainConfig, sim_exports: Sequence[str | Path] = (), *, progress: bool = True
@@ -77,25 +85,36 @@ def build_data(cfg: StereoTrainConfig, sim_exports: Sequence[str | Path] = (), *
     from pipeline.stereo.synth import random_pair
 
     sgbm = SgbmDisparity(DisparityConfig(num_disparities=cfg.num_disparities))
+    smooth = (cfg.smooth_radius, cfg.smooth_eps) if cfg.smooth_gate else None
     rng = np.random.default_rng(cfg.seed)
     items: list[dict] = []
     n = cfg.synth_pairs + cfg.val_pairs
     for _ in tqdm(range(n), disable=not progress, desc="synthetic scenes", unit="pair"):
         p = random_pair(rng, (cfg.synth_width, cfg.synth_height), max_disparity=cfg.max_disparity)
-        items.append(_prepare(p.left, p.right, p.disparity, sgbm))
+        items.append(_prepare(p.left, p.right, p.disparity, sgbm, smooth))
     train, val = items[: cfg.synth_pairs], items[cfg.synth_pairs:]
     for path in sim_exports:
         total = sim_export_frames(path)
         stride = max(1, total // max(1, cfg.sim_frames))
         for s in tqdm(load_sim_export(path, stride=stride, frames=cfg.sim_frames), disable=not progress,
                       desc=f"sim {Path(path).name}", unit="frame", total=min(cfg.sim_frames, total)):
-            train.append(_prepare(s.left, s.right, s.gt_disparity, sgbm))
+            train.append(_prepare(s.left, s.right, s.gt_disparity, sgbm, smooth))
     return train, val
+
+
+def _arch(cfg: StereoTrainConfig) -> dict[str, Any]:
+    """The ``build_net`` arguments of a configuration (stored in the checkpoint; older checkpoints lack the
+    smoothing-gate keys and load with their defaults)."""
+    arch: dict[str, Any] = {"width": cfg.width, "stem": cfg.stem, "pool": cfg.pool, "holes_only": cfg.holes_only,
+                            "valid_limit": cfg.valid_limit}
+    if cfg.smooth_gate:
+        arch.update(smooth_gate=True, smooth_radius=cfg.smooth_radius, smooth_eps=cfg.smooth_eps)
+    return arch
 
 
 def _batch(items: list[dict], rng: np.random.Generator, n: int, crop: int):
     torch = __import__("torch")
-    out = {k: [] for k in ("gl", "gr", "d_fill", "valid", "gt")}
+    out = {k: [] for k in ("gl", "gr", "d_fill", "valid", "gt", "d_smooth") if k in items[0]}
     for _ in range(n):
         it = items[int(rng.integers(len(items)))]
         h, w = it["gt"].shape
@@ -130,7 +149,8 @@ def evaluate_items(net, items: list[dict]) -> dict[str, float]:
     with torch.inference_mode():
         for it in items:
             t = lambda a, sc=1.0: torch.from_numpy(a.astype(np.float32) * sc)[None, None]  # noqa: E731
-            d = refine_forward(net, t(it["gl"], 1 / 255), t(it["gr"], 1 / 255), t(it["d_fill"]), t(it["valid"]))
+            d = refine_forward(net, t(it["gl"], 1 / 255), t(it["gr"], 1 / 255), t(it["d_fill"]), t(it["valid"]),
+                               t(it["d_smooth"]) if "d_smooth" in it else None)
             fill.append(disparity_metrics(it["d_fill"], it["gt"]))
             refined.append(disparity_metrics(d[0, 0].numpy(), it["gt"]))
     net.train()
@@ -153,8 +173,7 @@ def train(cfg: StereoTrainConfig, out: str | Path, *, sim_exports: Sequence[str 
     t_start = time.perf_counter()
     train_items, val_items = build_data(cfg, sim_exports, progress=progress)
     t_data = time.perf_counter() - t_start
-    net = build_net(width=cfg.width, stem=cfg.stem, pool=cfg.pool, holes_only=cfg.holes_only,
-                    valid_limit=cfg.valid_limit)
+    net = build_net(**_arch(cfg))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
     rng = np.random.default_rng(cfg.seed + 1)
@@ -166,7 +185,7 @@ def train(cfg: StereoTrainConfig, out: str | Path, *, sim_exports: Sequence[str 
     step = 0
     for step in bar:
         b = _batch(train_items, rng, cfg.batch, cfg.crop)
-        pred = refine_forward(net, b["gl"], b["gr"], b["d_fill"], b["valid"])
+        pred = refine_forward(net, b["gl"], b["gr"], b["d_fill"], b["valid"], b.get("d_smooth"))
         loss = _loss(pred, b["gt"], cfg.loss_clip)
         opt.zero_grad()
         loss.backward()
@@ -188,9 +207,7 @@ def train(cfg: StereoTrainConfig, out: str | Path, *, sim_exports: Sequence[str 
         "val_before": before, "val_after": after, "train_items": len(train_items), "val_items": len(val_items),
         "torch": str(torch.__version__),
     }
-    ck = {"version": CHECKPOINT_VERSION, "arch": {"width": cfg.width, "stem": cfg.stem, "pool": cfg.pool,
-                                                "holes_only": cfg.holes_only, "valid_limit": cfg.valid_limit},
-          "state_dict": net.state_dict(), "record": record}
+    ck = {"version": CHECKPOINT_VERSION, "arch": _arch(cfg), "state_dict": net.state_dict(), "record": record}
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     torch.save(ck, out)
     return record

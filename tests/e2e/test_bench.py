@@ -14,7 +14,7 @@ from server.bench import PAPER_OVERRIDES, format_bench, run_bench
 def test_bench_report_contract(cfg):
     report = run_bench(cfg, frames=8, scale=0.25, progress=False)
     json.dumps(report)  # --json prints it as is
-    for key in ("default", "paper", "default_sequential"):
+    for key in ("default", "paper", "default_sequential", "pipelined", "sgbm_net"):
         r = report[key]
         assert r["frames"] == 3 and r["fps"] > 0
         assert set(r["stage_ms"]) == set(STAGES) | {"total"}
@@ -27,10 +27,12 @@ def test_bench_report_contract(cfg):
     assert report["work_size"] == [640, 360]
     text = format_bench(report)
     assert "Whole pipeline" in text and "paper-faithful" in text and "(sequential)" in text
+    assert "pipelined" in text and "learned stereo (sgbm_net)" in text
 
 
 def test_paper_configuration_is_paper_faithful(cfg):
     paper = cfg.updated(PAPER_OVERRIDES)
     assert paper.distance.method == "knn_cylinder"
     assert paper.segmentation.full_resolution
+    assert paper.disparity.region == "frame" and cfg.disparity.region == "vessel"
     assert cfg.distance.method == "capsule" and not cfg.segmentation.full_resolution

@@ -59,8 +59,8 @@ class TestWarp:
         np.testing.assert_allclose(w.numpy()[..., 3:], left[..., 3:], atol=1e-6)
 
 
-def _checkpoint(path, *, zero_head: bool, holes_only: bool = True, valid_limit: float = 0.0):
-    arch = {"width": 8, "stem": 4, "pool": 4, "holes_only": holes_only, "valid_limit": valid_limit}
+def _checkpoint(path, *, zero_head: bool, holes_only: bool = True, valid_limit: float = 0.0, **extra):
+    arch = {"width": 8, "stem": 4, "pool": 4, "holes_only": holes_only, "valid_limit": valid_limit, **extra}
     net = refine.build_net(**arch)
     if not zero_head:
         torch.nn.init.normal_(net.head.weight, std=0.5)
@@ -103,6 +103,35 @@ class TestLearnedDisparity:
         moved = np.abs(d - d0)[ok]
         assert moved.max() <= 0.5 + 1e-4 and moved.mean() > 0.1
 
+    def test_untrained_smoothing_gate_takes_half_the_smoothing(self, pair, tmp_path):
+        """A zero head opens the gate half way (sigmoid(0)): SGBM's own pixels become the mean of SGBM and its
+        edge-aware smoothing; holes stay the filled value (zero residual)."""
+        import cv2
+
+        cfg = DisparityConfig(num_disparities=32)
+        w = _checkpoint(tmp_path / "g.pt", zero_head=True, smooth_gate=True, smooth_radius=4, smooth_eps=16.0)
+        d = refine.LearnedDisparity(cfg, weights=w)(*pair)
+        d0 = SgbmDisparity(cfg)(*pair)
+        fill = refine.fill_holes(d0)
+        smooth = refine.smooth_disparity(cv2.cvtColor(pair[0], cv2.COLOR_BGR2GRAY), fill, radius=4, eps=16.0)
+        ok = np.isfinite(d0)
+        np.testing.assert_allclose(d[ok], (0.5 * (d0 + smooth))[ok], atol=1e-4)
+        np.testing.assert_allclose(d[~ok], fill[~ok], atol=1e-4)
+        net, _ = refine.load_checkpoint(w)
+        t = torch.zeros(1, 1, 8, 8)
+        with pytest.raises(ValueError, match="d_smooth"):
+            refine.refine_forward(net, t, t, t, t)
+
+    def test_smoothing_keeps_edges_of_the_guide(self):
+        """The guided filter smooths within a region of the guide image and keeps a step where the guide has one."""
+        grey = np.zeros((40, 60), np.uint8)
+        grey[:, 30:] = 200
+        d = np.where(np.arange(60)[None, :] < 30, 10.0, 20.0).astype(np.float32) * np.ones((40, 1), np.float32)
+        noisy = d + np.random.default_rng(0).normal(0, 0.3, d.shape).astype(np.float32)
+        out = refine.smooth_disparity(grey, noisy, radius=4, eps=16.0)
+        assert np.abs(out - d)[:, 3:27].std() < 0.5 * np.abs(noisy - d)[:, 3:27].std()  # noise reduced
+        assert abs(out[:, 28].mean() - 10.0) < 0.3 and abs(out[:, 31].mean() - 20.0) < 0.3  # step kept
+
     def test_missing_weights_are_a_clear_error(self, tmp_path):
         with pytest.raises(FileNotFoundError, match="safear stereo train"):
             refine.LearnedDisparity(DisparityConfig(), weights=tmp_path / "missing.pt")
@@ -124,6 +153,56 @@ def test_training_smoke(tmp_path):
     assert ck["record"]["config"]["seed"] == 0
     rec2 = train(cfg, tmp_path / "w2.pt", progress=False)
     assert rec2["final_loss"] == rec["final_loss"]  # seeded: the same run gives the same losses
+
+
+@pytest.mark.parametrize("arch", [{"pool": 4, "smooth_gate": True}, {"pool": 8, "smooth_gate": True}, {"pool": 4},
+                                  {"pool": 4, "holes_only": False, "valid_limit": 0.5}])
+def test_cpu_path_equals_the_torch_forward(pair, arch):
+    """``refine_cpu`` (OpenCV for the full-resolution steps) computes what ``refine_forward`` (torch, the
+    training path) does, for every network variant; random head weights so that every branch matters."""
+    import cv2
+
+    d0 = refine.sgbm_base(SgbmDisparity(DisparityConfig(num_disparities=32)), *pair)
+    fill = refine.fill_holes(d0)
+    grey = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in pair]
+    smooth = refine.smooth_disparity(grey[0], fill)
+    net = refine.build_net(width=8, stem=4, **arch).eval()
+    torch.manual_seed(0)
+    torch.nn.init.normal_(net.head.weight, std=0.5)
+    torch.nn.init.constant_(net.head.bias, 0.3)
+
+    def t(a, scale=1.0):
+        return torch.from_numpy(np.ascontiguousarray(a.astype(np.float32) * np.float32(scale)))[None, None]
+
+    gate = arch.get("smooth_gate", False)
+    with torch.inference_mode():
+        ref = refine.refine_forward(net, t(grey[0], 1 / 255), t(grey[1], 1 / 255), t(fill), t(np.isfinite(d0)),
+                                    t(smooth) if gate else None)[0, 0].numpy()
+    got = refine.refine_cpu(net, grey[0], grey[1], fill, np.isfinite(d0), smooth if gate else None)
+    assert got.shape == ref.shape and got.dtype == np.float32
+    assert np.abs(got - ref).max() < 5e-3 and np.abs(got - fill).max() > 0.1  # equal, and not a no-op
+
+
+def test_zero_disparity_is_a_hole():
+    class Fake:
+        def __call__(self, left, right):
+            return np.array([[0.0, 5.0, np.nan, 7.5]], np.float32)
+
+    d = refine.sgbm_base(Fake(), None, None)
+    np.testing.assert_array_equal(np.isnan(d), [[True, False, True, False]])
+
+
+def test_training_smoke_with_the_smoothing_gate(tmp_path, pair):
+    from pipeline.stereo.train import StereoTrainConfig, train
+
+    cfg = StereoTrainConfig(synth_pairs=3, val_pairs=1, synth_width=96, synth_height=64, max_disparity=20,
+                            num_disparities=32, steps=3, batch=2, crop=48, width=8, stem=4, smooth_gate=True)
+    rec = train(cfg, tmp_path / "g.pt", progress=False)
+    assert rec["steps_done"] == 3 and np.isfinite(rec["final_loss"])
+    net, ck = refine.load_checkpoint(tmp_path / "g.pt")
+    assert net.smooth_gate and ck["arch"]["smooth_radius"] == 4
+    d = refine.LearnedDisparity(DisparityConfig(num_disparities=32), weights=tmp_path / "g.pt")(*pair)
+    assert np.isfinite(d).all()
 
 
 def test_cli_scores_sgbm_net_from_given_weights(tmp_path, capsys):
