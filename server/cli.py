@@ -73,7 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load_cfg(args)
     summary = run_headless(
         cfg, source=args.source, frames=args.frames, out_dir=args.out, realtime=args.realtime,
-        scale=args.scale, matrix_overrides=_matrix_overrides(args), progress=not args.quiet,
+        scale=args.scale, matrix_overrides=_matrix_overrides(args), progress=not args.quiet, video=not args.no_video,
     )
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -123,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--scale", type=float, default=None, help="simulator render scale of the native size")
     p.add_argument("--realtime", action="store_true", help="replay at recorded speed")
+    p.add_argument("--no-video", action="store_true",
+                   help="evaluation replay: no AR rendering, no overlay videos (frames.parquet and summary only)")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)

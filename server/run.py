@@ -205,14 +205,19 @@ def run_headless(
     scale: float | None = None,
     matrix_overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    video: bool = True,
 ) -> dict[str, Any]:
-    """Run the pipeline over ``frames`` frames of ``source``; write the outputs; return the summary."""
+    """Run the pipeline over ``frames`` frames of ``source``; write the outputs; return the summary.
+
+    ``video=False`` (``--no-video``, an evaluation replay): no AR rendering and no overlay videos - every
+    distance, pose and status in frames.parquet is the same, the rendering stage (two eyes) and the encoding
+    are saved (about 11 CPU-ms per frame at 640x360)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     # Offline, the source reads frame n + 1 in its own process while the pipeline works on frame n.
     src = open_source_process(source, cfg, prefetch=not realtime, realtime=realtime, frames=frames, scale=scale)
     try:
-        pipe = build_pipeline(cfg, src, matrix_overrides=matrix_overrides)
+        pipe = build_pipeline(cfg, src, matrix_overrides=matrix_overrides, render=video)
     except BaseException:
         _close(src)
         raise
@@ -220,7 +225,8 @@ def run_headless(
     w, h = pipe.rectified.size
     fps = float(getattr(src, "fps", 30.0) or 30.0)
     fourcc = cv2.VideoWriter_fourcc(*"mp4v")
-    writers = [cv2.VideoWriter(str(out / f"overlay_{eye}.mp4"), fourcc, fps, (w, h)) for eye in ("left", "right")]
+    writers = ([cv2.VideoWriter(str(out / f"overlay_{eye}.mp4"), fourcc, fps, (w, h)) for eye in ("left", "right")]
+               if video else [])
     rows: list[dict[str, Any]] = []
     total = frames if frames is not None else getattr(src, "num_frames", None)
     igtl = _start_igtl(cfg, pipe)
@@ -252,6 +258,7 @@ def run_headless(
     summary = summarize(rows, wall, risk_m=cfg.overlay.risk_m)
     summary["source"] = source
     summary["calibration"] = pipe.calibration.source
+    summary["video"] = video
     replay = _replay_truth(source, rows, cfg.overlay.risk_m)
     if replay is not None:
         summary["replay_truth"] = replay

@@ -83,3 +83,23 @@ def test_run_over_a_damaged_bag_flags_frames_instead_of_crashing(cfg, tmp_path):
         assert np.isnan(rows["psm1_distance_m"][k]) and np.isnan(rows["psm2_distance_m"][k])
     for k in (0, 1, 3, 9):
         assert not flags[k] & {"STALE", "RIGHT_MISSING", "PSM1_KINEMATICS_MISSING", "PSM2_KINEMATICS_MISSING"}
+
+
+def test_evaluation_replay_without_video_gives_the_same_rows(cfg, tmp_path):
+    """``--no-video`` skips the AR rendering and the overlay videos; every distance, pose and status is the
+    same as in the full run."""
+    import pandas as pd
+
+    from server.run import run_headless
+
+    bag = write_bag(tmp_path / "bag", BagSpec(frames=6))
+    full = run_headless(cfg, source=f"rosbag:{bag}", frames=None, out_dir=tmp_path / "full", progress=False)
+    fast = run_headless(cfg, source=f"rosbag:{bag}", frames=None, out_dir=tmp_path / "fast", progress=False,
+                        video=False)
+    assert full["video"] is True and fast["video"] is False
+    assert (tmp_path / "full" / "overlay_left.mp4").is_file()
+    assert not list((tmp_path / "fast").glob("*.mp4"))
+    a, b = (pd.read_parquet(tmp_path / d / "frames.parquet") for d in ("full", "fast"))
+    assert (b["ms_rendering"] == 0).all() and (a["ms_rendering"] > 0).all()
+    for col in ("status", "psm1_distance_m", "psm2_distance_m", "psm1_cloud_distance_m", "vessel_points"):
+        pd.testing.assert_series_equal(a[col], b[col], check_exact=False, atol=2e-4)
