@@ -34,6 +34,7 @@ full-resolution steps run in OpenCV (``refine_cpu``), the network in torch.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -206,7 +207,7 @@ def refine_forward(net, grey_l, grey_r, d_fill, valid, d_smooth=None):
 
 
 def refine_cpu(net, grey_l: np.ndarray, grey_r: np.ndarray, d_fill: np.ndarray, valid: np.ndarray,
-               d_smooth: np.ndarray | None = None) -> np.ndarray:
+               d_smooth: np.ndarray | None = None, *, run=None) -> np.ndarray:
     """``refine_forward`` for one image on the CPU with the full-resolution steps in OpenCV (the network alone
     in torch): the same result to float precision (tested), ~5 ms less at 640x360. cv2.remap (bilinear,
     replicated border) is ``grid_sample`` with ``align_corners=True``; an INTER_AREA resize by an integer
@@ -215,6 +216,8 @@ def refine_cpu(net, grey_l: np.ndarray, grey_r: np.ndarray, d_fill: np.ndarray, 
     Args:
         grey_l, grey_r: (h, w) uint8 grey images; d_fill: (h, w) float32 px; valid: (h, w) bool;
         d_smooth: (h, w) float32 px (``smooth_gate`` networks).
+        run: ``(1, C, h/pool, w/pool) float32 -> (1, K, h/pool, w/pool)`` evaluating ``net`` (an ONNX Runtime
+            session's run, say); None = ``net`` in torch.
     Returns:
         (h, w) float32 refined disparity, px.
     """
@@ -246,8 +249,12 @@ def refine_cpu(net, grey_l: np.ndarray, grey_r: np.ndarray, d_fill: np.ndarray, 
         if ph or pw:
             a = cv2.copyMakeBorder(a, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
         pooled.append(cv2.resize(a, ((w + pw) // k, (h + ph) // k), interpolation=cv2.INTER_AREA))
-    with torch.inference_mode():
-        out = net(torch.from_numpy(np.stack(pooled)[None])).numpy()[0]
+    x = np.ascontiguousarray(np.stack(pooled)[None], np.float32)
+    if run is not None:
+        out = run(x)[0]
+    else:
+        with torch.inference_mode():
+            out = net(torch.from_numpy(x)).numpy()[0]
     up = [cv2.resize(np.ascontiguousarray(o), (w + pw, h + ph), interpolation=cv2.INTER_LINEAR)[:h, :w] for o in out]
     if net.smooth_gate:
         r = up[0] * np.float32(RESIDUAL_SCALE)
@@ -260,6 +267,14 @@ def refine_cpu(net, grey_l: np.ndarray, grey_r: np.ndarray, d_fill: np.ndarray, 
         lim = np.float32(net.valid_limit)
         r = np.where(valid, lim * np.tanh(r / lim), r)
     return (d_fill + r).astype(np.float32)
+
+
+def _onnx_runner(net, threads: int):
+    """``run(x) -> y`` evaluating ``net`` in ONNX Runtime (exported now; dynamic input size)."""
+    from pipeline.perception.unet_segmenter import _ort_session, export_onnx
+
+    sess = _ort_session(export_onnx(net, net.stem.in_channels, 2), threads)
+    return lambda x: sess.run(None, {"x": x})[0]
 
 
 def load_checkpoint(path: str | Path):
@@ -286,12 +301,14 @@ class LearnedDisparity:
         threads: torch CPU threads for inference, process-wide (None: leave torch's setting). Default 1:
             at 640x360 on this shared 2-core machine 2 threads measured 553 ms per frame, 1 thread 47 ms.
         device: torch device; None = CUDA when present, else the CPU.
+        backend: the network on the CPU: "onnx" (ONNX Runtime, exported from the checkpoint at start), "torch",
+            or "auto" (ONNX Runtime when it is installed). On CUDA always torch.
     """
 
     name = "sgbm_net"
 
     def __init__(self, cfg: DisparityConfig, *, weights: str | Path | None = None, threads: int | None = 1,
-                 device: str | None = None):
+                 device: str | None = None, backend: str = "auto"):
         torch = _torch()
         if threads is not None:
             torch.set_num_threads(int(threads))
@@ -300,6 +317,16 @@ class LearnedDisparity:
         self.net, self.checkpoint = load_checkpoint(weights or DEFAULT_WEIGHTS)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.net.to(self.device)
+        self.backend = "torch"
+        self._run = None
+        if self.device.type == "cpu" and backend in ("auto", "onnx"):
+            try:
+                self._run = _onnx_runner(self.net, threads or 1)
+                self.backend = "onnx"
+            except Exception as exc:  # no onnxruntime / an export problem: torch does the same arithmetic
+                if backend == "onnx":
+                    raise
+                logging.getLogger(__name__).warning("sgbm_net: ONNX Runtime unavailable (%s); using torch", exc)
 
     def __call__(self, rect_left: np.ndarray, rect_right: np.ndarray) -> np.ndarray:
         import cv2
@@ -314,7 +341,7 @@ class LearnedDisparity:
         if self.net.smooth_gate:
             d_smooth = smooth_disparity(grey[0], d_fill, radius=self.net.smooth_radius, eps=self.net.smooth_eps)
         if self.device.type == "cpu":
-            return refine_cpu(self.net, grey[0], grey[1], d_fill, np.isfinite(d0), d_smooth)
+            return refine_cpu(self.net, grey[0], grey[1], d_fill, np.isfinite(d0), d_smooth, run=self._run)
 
         def t(a: np.ndarray, scale: float = 1.0):
             a = np.ascontiguousarray(a.astype(np.float32) * np.float32(scale))

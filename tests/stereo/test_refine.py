@@ -221,3 +221,14 @@ def test_cli_scores_sgbm_net_from_given_weights(tmp_path, capsys):
     assert main(["stereo", "eval", "--builtin", "motorcycle", "--weights", str(tmp_path / "junk.pt"),
                  "--method", "sgbm_net", "--quiet"]) == 2
     assert "sgbm_net weights" in capsys.readouterr().err
+
+
+def test_onnx_runtime_and_torch_backends_agree(pair, tmp_path):
+    """On the CPU the network runs in ONNX Runtime (exported from the checkpoint at start); torch gives the same."""
+    pytest.importorskip("onnxruntime")
+    w = _checkpoint(tmp_path / "g.pt", zero_head=False, smooth_gate=True)
+    cfg = DisparityConfig(num_disparities=32)
+    ort_est = refine.LearnedDisparity(cfg, weights=w, device="cpu", backend="onnx")
+    torch_est = refine.LearnedDisparity(cfg, weights=w, device="cpu", backend="torch")
+    assert ort_est.backend == "onnx" and torch_est.backend == "torch"
+    np.testing.assert_allclose(ort_est(*pair), torch_est(*pair), atol=1e-4)
