@@ -54,7 +54,9 @@ class StereoTrainConfig(BaseModel):
     smooth_gate: bool = False
     """Learn a per-pixel gate between SGBM's own pixels and their edge-aware smoothing (``smooth_disparity``)."""
     smooth_radius: int = 4
+    """Guided-filter radius of the smoothing the gate chooses from, px."""
     smooth_eps: float = 16.0
+    """Guided-filter regularisation, grey levels squared (larger = smoother across weak edges)."""
     loss_clip: float = 0.0
     """Truncate the per-pixel loss at this error, px (0 = no truncation)."""
     threads: int = 1
