@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from contextlib import contextmanager
 from types import SimpleNamespace
 
 import numpy as np
@@ -300,6 +301,20 @@ class TestStreams:
             client.post("/api/resume")
 
 
+@contextmanager
+def _console(cfg, source_factory, pipeline_factory, static_dir):
+    """A loopback console (loop on fake:30 with these factories, its first source adopted) and its client."""
+    lp = PerceptionLoop(cfg, "fake:30", source_factory=source_factory, pipeline_factory=pipeline_factory).start()
+    try:
+        deadline = time.time() + 5
+        while lp.context is None and time.time() < deadline:
+            time.sleep(0.01)
+        with TestClient(create_app(cfg, lp, static_dir=static_dir, host="127.0.0.1"), base_url=BASE_URL) as c:
+            yield c
+    finally:
+        lp.stop()
+
+
 class TestCalibrationErrors:
     """The console shows the errors of the calibration in use (issue 5): /api/state and the telemetry hello."""
 
@@ -335,18 +350,10 @@ class TestCalibrationErrors:
             return src
 
         cfg_file = cfg.updated({"camera": {"calibration": str(path)}})
-        lp = PerceptionLoop(cfg_file, "fake:30", source_factory=source_factory, pipeline_factory=pipe_f).start()
-        try:
-            deadline = time.time() + 5
-            while lp.context is None and time.time() < deadline:
-                time.sleep(0.01)
-            app = create_app(cfg_file, lp, static_dir=static_dir, host="127.0.0.1")
-            with TestClient(app, base_url=BASE_URL) as c:
-                cal = state(c)["calibration"]
-                with c.websocket_connect("/ws/telemetry") as ws:
-                    hello = json.loads(ws.receive_text())
-        finally:
-            lp.stop()
+        with _console(cfg_file, source_factory, pipe_f, static_dir) as c:
+            cal = state(c)["calibration"]
+            with c.websocket_connect("/ws/telemetry") as ws:
+                hello = json.loads(ws.receive_text())
         assert cal["source"] == "safear calibrate all" and cal["file"] == str(path)
         assert cal["errors"] == {"e_cam_px": 0.4137, "e_hand_hand_mm": 0.826, "e_hand_eye_px": 1.2894}
         assert cal["measured_at"] == self.WHEN
@@ -377,19 +384,11 @@ class TestCalibrationErrors:
                                                       measured_at={"camera": self.WHEN["camera"]}, source="file B")
             return src
 
-        lp = PerceptionLoop(cfg, "fake:30", source_factory=source_factory, pipeline_factory=pipe_f).start()
-        try:
-            deadline = time.time() + 5
-            while lp.context is None and time.time() < deadline:
-                time.sleep(0.01)
-            app = create_app(cfg, lp, static_dir=static_dir, host="127.0.0.1")
-            with TestClient(app, base_url=BASE_URL) as c:
-                assert state(c)["calibration"]["errors"]["e_cam_px"] is None
-                assert c.post("/api/source", json={"spec": "fake:20"}).status_code == 200
-                cal = state(c)["calibration"]
-                assert cal["source"] == "file B" and cal["errors"]["e_cam_px"] == 0.52
-                assert cal["measured_at"]["camera"] == self.WHEN["camera"]
-                assert c.post("/api/source", json={"spec": "dataset:/nope"}).status_code == 400
-                assert state(c)["calibration"] == cal
-        finally:
-            lp.stop()
+        with _console(cfg, source_factory, pipe_f, static_dir) as c:
+            assert state(c)["calibration"]["errors"]["e_cam_px"] is None
+            assert c.post("/api/source", json={"spec": "fake:20"}).status_code == 200
+            cal = state(c)["calibration"]
+            assert cal["source"] == "file B" and cal["errors"]["e_cam_px"] == 0.52
+            assert cal["measured_at"]["camera"] == self.WHEN["camera"]
+            assert c.post("/api/source", json={"spec": "dataset:/nope"}).status_code == 400
+            assert state(c)["calibration"] == cal
