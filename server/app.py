@@ -605,7 +605,7 @@ def serve(
     try:
         scene = Scene3D(viser_server, cfg)
         loop.add_context_listener(scene.set_context)
-        loop.add_observer(scene.update, name="scene3d")
+        loop.add_observer(scene.observe, name="scene3d")
         app = create_app(cfg, loop, sink=sink, routers=routers, auth=policy, viser_port=viser_server.get_port())
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         print(f"SafeAR console   http://{shown}:{port}/   (surgeon view: http://{shown}:{port}/surgeon)")

@@ -13,6 +13,7 @@ World frame: ``ecm`` (x right, y down, z along the endoscope's view), metres. No
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -114,6 +115,10 @@ class Scene3D:
         self._warn_rgb = _bgr_to_rgb(ov.warn_bgr)
         self._danger_rgb = _bgr_to_rgb(ov.danger_bgr)
         self.updates = 0
+        self.skipped = 0
+        """Frames ``observe`` did not apply because no browser had the 3D view open."""
+        self._unseen: FrameResult | None = None
+        self._lock = threading.Lock()  # observe (loop's observer thread) vs client_connected (viser's)
         self._has_mesh = False
         scene = server.scene
         scene.set_up_direction("-y")
@@ -122,6 +127,7 @@ class Scene3D:
         scene.configure_environment_map(hdri=None)
         server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False)
         server.gui.main_panel.minimize()
+        server.on_client_connect(self.client_connected)
         cam = server.initial_camera
         cam.near = 0.001
         cam.position = (0.06, -0.09, -0.06)
@@ -191,7 +197,29 @@ class Scene3D:
             return self._warn_rgb
         return self._model_rgb
 
+    def observe(self, result: FrameResult) -> None:
+        """The loop's per-frame observer: ``update`` while some browser has the 3D view open. With none
+        (the default page under software WebGL keeps it paused, the surgeon view has none) the frame is only
+        kept, and applied when a client connects, so that it starts from the newest frame: updating nodes
+        nobody sees cost the console ~2 ms of CPU per frame and the GIL."""
+        with self._lock:
+            if not self.server.get_clients():
+                self._unseen = result
+                self.skipped += 1
+                return
+            self._unseen = None
+            self.update(result)
+
+    def client_connected(self, _client: object = None) -> None:
+        """viser's on_client_connect: bring the scene up to the newest frame kept by ``observe``."""
+        with self._lock:
+            result, self._unseen = self._unseen, None
+            if result is not None:
+                self._last_update = -math.inf
+                self.update(result)
+
     def update(self, result: FrameResult) -> None:
+        """Apply one frame to the scene's nodes (at most ``max_rate_hz``)."""
         now = time.monotonic()
         if now - self._last_update < self.min_interval_s:
             return

@@ -84,7 +84,7 @@ class LiveConsole:
         if self.viser is not None:
             scene = Scene3D(self.viser, self.cfg, max_rate_hz=float(os.environ.get("SCENE_HZ", "0")) or None)
             self.loop.add_context_listener(scene.set_context)
-            self.loop.add_observer(scene.update, name="scene3d")
+            self.loop.add_observer(scene.observe, name="scene3d")
         self.loop.start()
         self.app = create_app(self.cfg, self.loop, static_dir=self.static_dir, host="127.0.0.1", auth=self.auth,
                               viser_port=self.viser.get_port() if self.viser else None)

@@ -26,6 +26,7 @@ def run_module(body: str) -> object:
         f'const stats = await import("{(js / "stats.js").as_uri()}");\n'
         f'globalThis.WebSocket = class {{}};\n'
         f'const video = await import("{(js / "video.js").as_uri()}");\n'
+        f'const paint = await import("{(js / "paint.js").as_uri()}");\n'
         f"const out = await (async () => {{ {body} }})();\n"
         "console.log(JSON.stringify(out));\n"
     )
@@ -89,3 +90,38 @@ def test_header_parsed_as_the_server_packs_it():
     assert h["stream"] == "plain_right" and h["plain"] is True and h["seq"] == 123456 and h["sourceSeq"] == 77
     assert h["captureMs"] == pytest.approx(1_700_000_000_125.0) and h["sendMs"] == pytest.approx(1_700_000_000_250.0)
     assert out["bad"] == "bad magic" and out["jpeg"] == [0xFF, 0xD8]
+
+
+def test_paint_sync_runs_updates_with_the_video_and_urgent_changes_at_once():
+    # 15 fps video for 1 s, then 300 ms without video; a task with every frame, one at 4 Hz, and an urgent
+    # condition that flips once while the video runs.
+    out = run_module("""
+      const p = new paint.PaintSync({ idleMs: 100, tickMs: 50 });
+      const log = { safety: [], panels: [] };
+      let flip = false;
+      p.add(() => log.safety.push(now), 0, () => { const f = flip; flip = false; return f; });
+      p.add(() => log.panels.push(now), 250);
+      let now = 0;
+      const timeline = [];
+      for (let t = 0; t <= 1300; t += 1) timeline.push(t);
+      let nextFrame = 0;
+      const frames = [];
+      for (now of timeline) {
+        if (now === 510) flip = true;   // e.g. a gauge went to NO DATA between two frames
+        if (now < 1000 && now >= nextFrame) { p.videoFrame(now); frames.push(now); nextFrame += 1000 / 15; }
+        if (now % 50 === 0) p.tick(now);
+      }
+      return { log, runs: p.runs, frames };
+    """)
+    safety, panels = out["log"]["safety"], out["log"]["panels"]
+    frames = out["frames"]
+    assert len(frames) == 15
+    with_video = [t for t in safety if t < 1000]
+    assert 550 in with_video  # the urgent change: at the next tick after it (510 -> 550), not the next frame
+    assert sorted(set(with_video) - {550}) == [t for t in frames if t < 1000]  # otherwise once per frame
+    idle = [t for t in safety if t >= 1000]
+    last = frames[-1]  # ~933 ms
+    assert idle == [t for t in range(1000, 1301, 50) if t - last > 100] == [1050, 1100, 1150, 1200, 1250, 1300]
+    assert [t for t in panels if t < 1000] == frames[::4]  # every 4th frame at 15 fps
+    assert [t for t in panels if t >= 1000] == [1050, 1300]  # then on its own 250 ms period (last: 800)
+    assert out["runs"] == {"video": 15 + 4, "timer": 6 + 2, "urgent": 1}

@@ -84,6 +84,33 @@ def test_scene_nodes_update_by_assignment(cfg, viser_server):
     assert not scene.cloud.visible and not scene.mesh.visible
 
 
+def test_scene_waits_for_a_viewer_and_starts_it_from_the_newest_frame(cfg, viser_server, monkeypatch):
+    # viser counts a browser as a client after its first camera message; stand in for that (and for the
+    # on_client_connect call that follows) directly.
+    scene = Scene3D(viser_server, cfg)
+    src = FakeSource()
+    pipe = FakePipeline(cfg, src)
+    scene.set_context(_context_for("fake", src, pipe, cfg))
+    frames = iter(src)
+    first, newest = pipe(next(frames)), pipe(next(frames))
+    scene.observe(first)
+    scene.observe(newest)
+    assert scene.updates == 0 and scene.skipped == 2 and not scene.cloud.visible  # nobody watching
+
+    monkeypatch.setattr(viser_server, "get_clients", lambda: {0: object()})
+    scene.client_connected(object())
+    assert scene.updates == 1  # the viewer starts from the newest frame, not the first
+    assert np.allclose(scene.cloud.points, newest.vessel_cloud_ecm, atol=1e-4)  # viser keeps float16
+    assert not np.allclose(scene.cloud.points, first.vessel_cloud_ecm, atol=1e-4)
+    assert np.allclose(scene.instruments["psm1"].frame.position, newest.psm1.tip_ecm)
+    scene.client_connected(object())
+    assert scene.updates == 1  # a second viewer: nothing new to apply
+    third = pipe(next(frames))
+    scene.observe(third)  # with a viewer every frame is applied
+    assert scene.updates == 2 and scene.skipped == 2
+    assert np.allclose(scene.cloud.points, third.vessel_cloud_ecm, atol=1e-4)
+
+
 def test_viser_proxy_http_and_websocket(cfg, loop, static_dir, viser_server):
     app = create_app(cfg, loop, static_dir=static_dir, host="127.0.0.1", viser_port=viser_server.get_port())
     with TestClient(app, base_url=BASE_URL) as c:

@@ -5,6 +5,7 @@ import { VideoStream } from "./video.js";
 import { TelemetryStream } from "./telemetry.js";
 import { Gauge } from "./gauges.js";
 import { gaugeReading } from "./safety.js";
+import { PaintSync } from "./paint.js";
 
 const $ = (id) => document.getElementById(id);
 const shown = new Map();
@@ -113,7 +114,12 @@ else if (sceneMode === "auto" && software) {
 } else loadScene();
 
 const canvases = { left: $("canvas-left"), right: $("canvas-right") };
-const video = new VideoStream("/ws/video?streams=overlay_left,overlay_right", { canvasFor: (side) => canvases[side] }).start();
+// gauges, eye states and panels are updated with the video frames (paint.js); started below
+const paint = new PaintSync();
+const video = new VideoStream("/ws/video?streams=overlay_left,overlay_right", {
+  canvasFor: (side) => canvases[side],
+  onFrame: () => paint.videoFrame(),
+}).start();
 // viser's own client retries a lost connection only while its document has focus (an iframe the operator
 // has not clicked into never does), so after a server restart or a dropped connection the 3D view would stay
 // frozen: reload it whenever the telemetry socket reconnects (each connection starts with "hello").
@@ -130,7 +136,9 @@ function onTelemetry(msg) {
 const telemetry = new TelemetryStream("/ws/telemetry", { onMessage: onTelemetry }).start();
 let serverState = null;
 
-// ---------------------------------------------------------------------------------- safety (20 Hz)
+// ---------------------------------------------------------------------------------- safety
+// With every video frame, at 20 Hz while the video is idle, and at once (next 50 ms tick) whenever a gauge
+// or an eye changes between showing data and NO DATA (paint.js).
 const eyes = { left: $("eye-left"), right: $("eye-right") };
 const gaugeState = { psm1: null, psm2: null };
 function setData(el, text) {
@@ -141,21 +149,38 @@ function why(fresh, age) {
   if (!video.connected) return "video disconnected";
   return Number.isFinite(age) ? "newest frame is old" : "no frame yet";
 }
-function safetyTick() {
-  const now = Date.now();
-  for (const key of ["psm1", "psm2"]) {
-    const r = gaugeReading(telemetry.frame, telemetry.recvLocal, key, { staleMs, connected: telemetry.connected, nowMs: now });
-    gauges[key].show(r.mm, r.reason);
-    gaugeState[key] = r;
+/** What the gauges and eyes should show now, and `key`: which of them show data (and why not). */
+function safetyNow(now = Date.now()) {
+  const readings = {};
+  const sides = {};
+  const key = [];
+  for (const k of ["psm1", "psm2"]) {
+    const r = gaugeReading(telemetry.frame, telemetry.recvLocal, k, { staleMs, connected: telemetry.connected, nowMs: now });
+    readings[k] = r;
+    key.push(r.mm === null ? (r.reason || "").split(" (")[0] : "ok");
   }
   for (const side of ["left", "right"]) {
     const age = video.ageMs(side, now);
     const fresh = video.connected && age <= staleMs;
-    eyes[side].classList.toggle("stale", !fresh);
-    setData(eyes[side].querySelector(".why"), why(fresh, age));
+    sides[side] = { fresh, why: why(fresh, age) };
+    key.push(sides[side].why || "ok");
   }
+  return { readings, sides, key: key.join("|") };
 }
-setInterval(safetyTick, 50);
+let shownSafety = null;
+function safetyTick() {
+  const s = safetyNow();
+  for (const key of ["psm1", "psm2"]) {
+    gauges[key].show(s.readings[key].mm, s.readings[key].reason);
+    gaugeState[key] = s.readings[key];
+  }
+  for (const side of ["left", "right"]) {
+    eyes[side].classList.toggle("stale", !s.sides[side].fresh);
+    setData(eyes[side].querySelector(".why"), s.sides[side].why);
+  }
+  shownSafety = s.key;
+}
+paint.add(safetyTick, 0, () => safetyNow().key !== shownSafety);
 
 // ---------------------------------------------------------------------------------- calibration errors
 const esc = (t) => String(t).replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
@@ -250,7 +275,7 @@ function renderPanels() {
     setData(eyes[side].querySelector(".seq"), st ? `#${st.lastSeq}` : "");
   }
 }
-setInterval(renderPanels, 250);
+paint.add(renderPanels, 250).start();
 
 async function refreshState() {
   try {
@@ -311,6 +336,10 @@ window.safearStats = {
   },
   get stale() {
     return { left: eyes.left.classList.contains("stale"), right: eyes.right.classList.contains("stale") };
+  },
+  /** How often the page's updates ran with a video frame, on the idle timer, or at once (paint.js). */
+  get paintRuns() {
+    return { ...paint.runs };
   },
   get sceneReloads() {
     return sceneReloads;

@@ -7,6 +7,7 @@ import { VideoStream } from "./video.js";
 import { TelemetryStream } from "./telemetry.js";
 import { Gauge } from "./gauges.js";
 import { gaugeReading } from "./safety.js";
+import { PaintSync } from "./paint.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -39,7 +40,9 @@ function videoPath() {
 }
 // In mono the one visible figure (#eye-left) shows whichever eye was asked for.
 const canvasFor = (side) => (stereo ? $(`canvas-${side}`) : $("canvas-left"));
-const video = new VideoStream(videoPath(), { canvasFor }).start();
+// gauges, eye states and the info line are updated with the video frames (paint.js); started below
+const paint = new PaintSync();
+const video = new VideoStream(videoPath(), { canvasFor, onFrame: () => paint.videoFrame() }).start();
 const telemetry = new TelemetryStream("/ws/telemetry").start();
 
 function activeSides() {
@@ -73,30 +76,48 @@ function why(fresh, age) {
   return Number.isFinite(age) ? "newest frame is old" : "no frame yet";
 }
 let control = false;
-function safetyTick() {
-  const now = Date.now();
+/** What the gauges and eyes should show now, and `key`: which of them show data (and why not). */
+function safetyNow(now = Date.now()) {
   const session = telemetry.session;
-  const wasControl = control;
-  control = !!(session && session.modality === "control");
-  document.body.classList.toggle("control", control);
-  if (control !== wasControl) footer(); // the mode line follows at once, not on its next 0.5 s refresh
-  for (const key of ["psm1", "psm2"]) {
-    readings[key] = control
+  const isControl = !!(session && session.modality === "control");
+  const r = {};
+  const key = [isControl ? "control" : "ar"];
+  for (const k of ["psm1", "psm2"]) {
+    r[k] = isControl
       ? { mm: null, reason: "control modality (gauges hidden)" }
-      : gaugeReading(telemetry.frame, telemetry.recvLocal, key, { staleMs, connected: telemetry.connected, nowMs: now });
+      : gaugeReading(telemetry.frame, telemetry.recvLocal, k, { staleMs, connected: telemetry.connected, nowMs: now });
+    key.push(r[k].mm === null ? (r[k].reason || "").split(" (")[0] : "ok");
   }
-  for (const { key, g } of gauges) g.show(readings[key].mm, readings[key].reason);
-  const sides = activeSides();
-  const figureFor = (side) => (stereo ? figures[side] : figures.left);
-  for (const side of sides) {
+  const sides = {};
+  for (const side of activeSides()) {
     const age = video.ageMs(side, now);
     const fresh = video.connected && age <= staleMs;
-    const fig = figureFor(side);
-    fig.classList.toggle("stale", !fresh);
-    setData(fig.querySelector(".why"), why(fresh, age));
+    sides[side] = { fresh, why: why(fresh, age) };
+    key.push(`${side}:${sides[side].why || "ok"}`);
   }
+  return { control: isControl, readings: r, sides, key: key.join("|") };
 }
-setInterval(safetyTick, 50);
+let shownSafety = null;
+function safetyTick() {
+  const s = safetyNow();
+  const wasControl = control;
+  control = s.control;
+  document.body.classList.toggle("control", control);
+  if (control !== wasControl) footer(); // the mode line follows at once, not on its next 0.5 s refresh
+  readings.psm1 = s.readings.psm1;
+  readings.psm2 = s.readings.psm2;
+  for (const { key, g } of gauges) g.show(readings[key].mm, readings[key].reason);
+  const figureFor = (side) => (stereo ? figures[side] : figures.left);
+  for (const [side, st] of Object.entries(s.sides)) {
+    const fig = figureFor(side);
+    fig.classList.toggle("stale", !st.fresh);
+    setData(fig.querySelector(".why"), st.why);
+  }
+  shownSafety = s.key;
+}
+// With every video frame, at 20 Hz while the video is idle, and at once (next 50 ms tick) whenever a gauge
+// or an eye changes between showing data and NO DATA, or the modality changes (paint.js).
+paint.add(safetyTick, 0, () => safetyNow().key !== shownSafety);
 
 let showInfo = true;
 function footer() {
@@ -109,7 +130,7 @@ function footer() {
   const mode = control ? "CONTROL" : "AR";
   el.textContent = `${mode} · ${video.fps().toFixed(1)} fps · p95 ${p95}${conn} · s: stereo/mono · f: full screen · i: hide`;
 }
-setInterval(footer, 500);
+paint.add(footer, 500).start();
 
 let pointerTimer = null;
 window.addEventListener("mousemove", () => {
@@ -155,6 +176,10 @@ window.safearStats = {
   },
   get stale() {
     return Object.fromEntries(activeSides().map((s) => [s, (stereo ? figures[s] : figures.left).classList.contains("stale")]));
+  },
+  /** How often the page's updates ran with a video frame, on the idle timer, or at once (paint.js). */
+  get paintRuns() {
+    return { ...paint.runs };
   },
   reset() {
     video.resetStats();

@@ -1,6 +1,10 @@
 // The overlay video: binary WebSocket messages (40-byte header + JPEG, docs/console.md), decoded off the
 // main thread, drawn on the next animation frame (newest only), acknowledged after drawing so that the
 // server never runs ahead of what this page can show (no backlog).
+//
+// Decoding uses WebCodecs' ImageDecoder straight from the message bytes where the browser has it: the
+// Blob + createImageBitmap path (the fallback) sends every image through the browser process's blob
+// registry first, which measured 0.15 of a core more for four pages at 15 fps on the 2-core test machine.
 
 import { ReconnectingSocket, wsUrl } from "./net.js";
 import { LatencyStats, RateMeter } from "./stats.js";
@@ -9,6 +13,24 @@ import { frameAgeMs } from "./safety.js";
 export const STREAMS = ["overlay_left", "overlay_right", "plain_left", "plain_right"];
 export const HEADER_BYTES = 40;
 const MAGIC = [0x53, 0x41, 0x46, 0x52]; // "SAFR"
+
+/**
+ * Decode one JPEG (a view on the message, after the header) into {image, width, height, close()}, where
+ * `image` is anything CanvasRenderingContext2D.drawImage accepts (a VideoFrame or an ImageBitmap).
+ */
+export async function decodeJpeg(bytes) {
+  if (typeof ImageDecoder === "function") {
+    const decoder = new ImageDecoder({ data: bytes, type: "image/jpeg" });
+    try {
+      const { image } = await decoder.decode();
+      return { image, width: image.displayWidth, height: image.displayHeight, close: () => image.close() };
+    } finally {
+      decoder.close();
+    }
+  }
+  const bitmap = await createImageBitmap(new Blob([bytes], { type: "image/jpeg" }));
+  return { image: bitmap, width: bitmap.width, height: bitmap.height, close: () => bitmap.close() };
+}
 
 export function parseHeader(buf) {
   if (buf.byteLength < HEADER_BYTES) throw new Error("short frame message");
@@ -45,12 +67,17 @@ function newSide() {
 export class VideoStream {
   /**
    * @param {string} path  e.g. "/ws/video?streams=overlay_left,overlay_right"
-   * @param {{canvasFor: (side: string, header: object) => HTMLCanvasElement|null, onDraw?: Function}} opts
+   * @param {{canvasFor: (side: string, header: object) => HTMLCanvasElement|null, onDraw?: Function,
+   *          onFrame?: Function}} opts
+   * `onDraw(side, header, latencyMs)` after each eye is drawn; `onFrame()` once per animation frame that
+   * drew something, after the drawing: the place for DOM updates that should reach the screen together
+   * with the image (one layout, paint and composite per video frame, not one per update).
    */
-  constructor(path, { canvasFor, onDraw = () => {} }) {
+  constructor(path, { canvasFor, onDraw = () => {}, onFrame = () => {} }) {
     this.path = path;
     this.canvasFor = canvasFor;
     this.onDraw = onDraw;
+    this.onFrame = onFrame;
     this.latency = new LatencyStats(600);
     this.sides = {};
     this.pending = new Map();
@@ -115,8 +142,7 @@ export class VideoStream {
     this.lastRecvSeq[header.stream] = header.seq;
     let bitmap;
     try {
-      const blob = new Blob([new Uint8Array(ev.data, HEADER_BYTES)], { type: "image/jpeg" });
-      bitmap = await createImageBitmap(blob);
+      bitmap = await decodeJpeg(new Uint8Array(ev.data, HEADER_BYTES));
     } catch (err) {
       this.decodeErrors += 1;
       this.ack(header, ws);
@@ -145,6 +171,7 @@ export class VideoStream {
 
   drawPending() {
     this.rafScheduled = false;
+    let drew = false;
     for (const [sideName, p] of this.pending) {
       const s = this.side(sideName);
       if (p.header.seq <= s.lastSeq && p.ws === this.socket.ws) {
@@ -156,7 +183,7 @@ export class VideoStream {
             canvas.width = p.bitmap.width;
             canvas.height = p.bitmap.height;
           }
-          canvas.getContext("2d").drawImage(p.bitmap, 0, 0);
+          canvas.getContext("2d").drawImage(p.bitmap.image, 0, 0);
         }
         const now = Date.now();
         if (s.drawLocal !== null) s.maxGapMs = Math.max(s.maxGapMs, now - s.drawLocal);
@@ -170,11 +197,13 @@ export class VideoStream {
         s.recvLocal = p.recvLocal;
         s.drawLocal = now;
         this.onDraw(sideName, p.header, latency);
+        drew = true;
       }
       p.bitmap.close();
       this.ack(p.header, p.ws);
     }
     this.pending.clear();
+    if (drew) this.onFrame();
   }
 
   ack(header, ws) {
