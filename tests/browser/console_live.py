@@ -129,24 +129,41 @@ def wait_js(page, expr: str, timeout_s: float = 15.0, step_s: float = 0.1):
     raise AssertionError(f"timed out waiting for {expr!r} (last: {last!r})")
 
 
-def cpu_seconds() -> tuple[float, float]:
-    """CPU time (user + system, s) used so far by (this process: the console's loop, sim, pipeline, uvicorn,
-    viser, and the test; every live descendant: Playwright's driver and Chromium's processes). Their rates
-    over a window are the machine share the console and the browsers actually got: a load-independent view
-    of their cost."""
+CpuTimes = tuple[float, dict[int, tuple[bool, float]]]
+
+
+def cpu_seconds() -> CpuTimes:
+    """CPU time (user + system, s) used so far by this process (the console's loop, pipeline, uvicorn, viser,
+    and the test) and by each live descendant (pid -> (is the simulator's process, seconds); the others are
+    Playwright's driver and Chromium's processes). Their rates over a window are the machine share the
+    console, the simulator and the browsers actually got: a load-independent view of their cost.
+    ``cpu_used`` turns two of these into a window's."""
     import psutil
 
     me = psutil.Process()
     t = me.cpu_times()
-    own = t.user + t.system
-    kids = 0.0
+    kids: dict[int, tuple[bool, float]] = {}
     for proc in me.children(recursive=True):
         try:
             c = proc.cpu_times()
-            kids += c.user + c.system
+            kids[proc.pid] = ("pipeline.sources.process" in " ".join(proc.cmdline()), c.user + c.system)
         except (psutil.NoSuchProcess, psutil.AccessDenied):
             pass
-    return own, kids
+    return t.user + t.system, kids
+
+
+def cpu_used(before: CpuTimes, after: CpuTimes) -> tuple[float, float, float]:
+    """(this process, the simulator's process, the browsers) CPU seconds between two ``cpu_seconds``. A
+    descendant that ended in between (a closed page's renderer) counts 0, not minus its whole life; a new one
+    counts from its start."""
+    sim = browsers = 0.0
+    for pid, (is_sim, t) in after[1].items():
+        used = t - before[1].get(pid, (is_sim, 0.0))[1]
+        if is_sim:
+            sim += used
+        else:
+            browsers += used
+    return after[0] - before[0], sim, browsers
 
 
 def measure(pages, seconds: float, *, during=None) -> list[dict]:
@@ -169,9 +186,8 @@ def measure(pages, seconds: float, *, during=None) -> list[dict]:
         sides = snap["video"]["sides"].values()
         snap["window_fps"] = min((s["frames"] for s in sides), default=0) * 1000.0 / elapsed_ms
         snap["max_gap_ms"] = max((s.get("maxGapMs", 0) for s in sides), default=0)
-        snap["cpu_server_s"] = cpu1[0] - cpu0[0]
-        snap["cpu_browser_s"] = cpu1[1] - cpu0[1]
-        snap["cpu_cores"] = (snap["cpu_server_s"] + snap["cpu_browser_s"]) / max(wall, 1e-6)
+        snap["cpu_server_s"], snap["cpu_sim_s"], snap["cpu_browser_s"] = cpu_used(cpu0, cpu1)
+        snap["cpu_cores"] = (snap["cpu_server_s"] + snap["cpu_sim_s"] + snap["cpu_browser_s"]) / max(wall, 1e-6)
         snap["cpu_browser_cores"] = snap["cpu_browser_s"] / max(wall, 1e-6)
         snap["window_s"] = wall
         out.append(snap)
