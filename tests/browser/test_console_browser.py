@@ -81,6 +81,84 @@ def _capacity(label, snap, frames: int) -> None:
           f"{free * 1e3 / max(server_ms + sim_ms, 1e-6):.1f} fps on {cores} idle cores (estimate)")
 
 
+def test_operator_console_end_to_end(browser, fake_console):
+    page, errors = _open_operator(browser, fake_console.url)
+
+    # frames arrive with increasing sequence numbers and finite latency
+    snap = measure([page], 4.0)[0]
+    _report("operator, 1 client, fake pipeline", snap)
+    left = snap["video"]["sides"]["left"]
+    assert left["frames"] > 10 and snap["video"]["seqErrors"] == 0
+    assert snap["window_fps"] >= MIN_FPS
+    assert math.isfinite(snap["latency"]["p95"]) and 0 <= snap["latency"]["p50"] <= snap["latency"]["p95"] <= MAX_P95_MS
+    wait_js(page, "!window.safearStats.stale.left && !window.safearStats.stale.right "
+                  "&& window.safearStats.gauges.psm1.mm !== null && window.safearStats.gauges.psm2.mm !== null", 5.0)
+    g = page.evaluate("window.safearStats.gauges")
+    assert 0 < g["psm1"]["mm"] < 60 and 0 < g["psm2"]["mm"] < 60
+    # while the video flows, gauges and panels are updated in the frames that draw it (paint.js)
+    runs = page.evaluate("window.safearStats.paintRuns")
+    assert runs["video"] > 50 and runs["video"] > 3 * runs["timer"], runs
+
+    # the calibration in use: simulator truth, so no measured errors
+    wait_js(page, "document.getElementById('c-source').textContent !== '–'", 5.0)
+    assert page.locator("#c-source").inner_text() == "simulator truth"
+    assert page.locator("#c-cam").inner_text() == "not measured"
+
+    # the 3D scene: this machine has no GPU, so Chromium renders WebGL in software and the page starts with
+    # the 3D view paused (it would take the CPU the overlay needs); "Show 3D view" loads it. Then viser's
+    # WebGL canvas inside the iframe (another site: its own renderer process) draws the instruments and vessel.
+    assert page.evaluate("window.safearStats.softwareWebgl") is True
+    assert page.evaluate("window.safearStats.scene") == "paused"
+    assert page.evaluate("document.getElementById('scene')") is None
+    page.locator("#scene-show").click()
+    assert page.evaluate("window.safearStats.scene") == "live"
+    assert "fixedDpr=0.5" in page.evaluate("document.getElementById('scene').src")
+    assert page.evaluate("new URL(document.getElementById('scene').src).hostname") == "localhost"
+    page.frame_locator("#scene").locator("canvas").first.wait_for(timeout=20000)
+    deadline = time.time() + 20
+    while True:
+        coloured, std = _scene_pixels(page)
+        if coloured > 500 or time.time() > deadline:
+            break
+        time.sleep(0.5)
+    print(f"\n[3D canvas] {coloured} coloured pixels, std {std:.1f}")
+    assert coloured > 500 and std > 5, f"3D canvas looks blank ({coloured} coloured pixels, std {std:.1f})"
+
+    # start / stop a session from the page; the server's state follows
+    page.fill("#subject", "E2E01")
+    page.select_option("#modality", "ar")
+    page.fill("#round", "3")
+    page.click("#btn-start")
+    wait_js(page, "window.safearStats.telemetry.session !== null")
+    active = fake_console.state()["session"]["active"]
+    assert active["subject_id"] == "E2E01" and active["modality"] == "ar" and active["round"] == 3
+    page.click("#btn-reregister")
+    deadline = time.time() + 5
+    while fake_console.state()["engine"]["reregister_requests"] < 1 and time.time() < deadline:
+        time.sleep(0.05)
+    assert fake_console.state()["engine"]["reregister_requests"] == 1
+    assert fake_console.made["pipelines"][-1].global_requests == 1
+    page.wait_for_timeout(300)
+    page.screenshot(path=str(ARTIFACTS / "console_test.png"))
+    page.click("#btn-stop")
+    wait_js(page, "window.safearStats.telemetry.session === null")
+    assert fake_console.state()["session"]["active"] is None
+
+    # pause: no new frames -> NO DATA on the gauges and over both eyes (the page decides, within stale_ms)
+    page.click("#btn-pause")
+    within_s = STALE_MS / 1000 + 1.0  # stale_ms + the page's 50 ms tick, with room for a loaded machine
+    wait_js(page, "window.safearStats.gauges.psm1.mm === null && window.safearStats.gauges.psm2.mm === null", within_s, 0.02)
+    wait_js(page, "window.safearStats.stale.left && window.safearStats.stale.right", within_s)
+    assert fake_console.state()["engine"]["state"] == "paused"
+    assert page.locator("#gauge-psm1").get_attribute("data-state") == "nodata"
+    assert "NO DATA" in page.locator("#gauge-psm2 .gauge-value").inner_text()
+    page.click("#btn-pause")  # now "Resume"
+    wait_js(page, "window.safearStats.gauges.psm1.mm !== null")
+    assert fake_console.state()["engine"]["state"] == "running"
+    assert not errors, errors
+    page.close()
+
+
 def _open(browser, url, path):
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.goto(url + path)
