@@ -343,16 +343,14 @@ class Pipeline:
         if not _kinematics_ok(frame.psm2):
             per.status |= Status.PSM2_KINEMATICS_MISSING
         if images_ok:
-            with timer("distance"):
-                if not (per.status & Status.PSM1_KINEMATICS_MISSING):
-                    tip, rcm = correct_psm1(self.calibration.T_psm2_psm1, frame.psm1)
-                    psm1 = guarded("distance", lambda: self._distance(tip, rcm, per.cloud, reg)) or psm1
-                if not (per.status & Status.PSM2_KINEMATICS_MISSING):
-                    kin = frame.psm2
-                    psm2 = (
-                        guarded("distance", lambda: self._distance(kin.tip_ecm, kin.rcm_ecm, per.cloud, reg))
-                        or psm2
-                    )
+            # Each arm's call is timed by ``guarded`` and the two add up to the stage's ms (an enclosing timer
+            # here would count the stage twice).
+            if not (per.status & Status.PSM1_KINEMATICS_MISSING):
+                psm1 = guarded("distance", lambda: self._distance(
+                    *correct_psm1(self.calibration.T_psm2_psm1, frame.psm1), per.cloud, reg)) or psm1
+            if not (per.status & Status.PSM2_KINEMATICS_MISSING):
+                kin = frame.psm2
+                psm2 = guarded("distance", lambda: self._distance(kin.tip_ecm, kin.rcm_ecm, per.cloud, reg)) or psm2
 
         # 7. AR rendering (NO DATA wherever an input is missing or stale)
         overlay_left = overlay_right = None

@@ -331,3 +331,33 @@ def test_failed_segmentation_skips_matching(cfg, sim_source, good_frame, monkeyp
     assert any("segmenter exploded" in m for m in r.messages)
     assert r.overlay_left is not None  # the overlay still shows (gauges from the last registration / NO DATA)
     pipe.close()
+
+
+def test_stage_ms_counts_each_stage_once(pipe, good_frame):
+    """Each stage's ms is the time spent in it, once: with the distance and rendering stages slowed by a known
+    delay per call, their ms are those delays (the two arms' distance calls add up), not a multiple of them."""
+    import time
+
+    delay_s = 0.03
+    pipe(good_frame)  # global registration out of the way
+    distancer, renderer = pipe.distancer, pipe.renderer
+    calls = {"distance": 0, "rendering": 0}
+
+    def slow(stage, fn):
+        def wrapped(*args, **kwargs):
+            calls[stage] += 1
+            time.sleep(delay_s)
+            return fn(*args, **kwargs)
+        return wrapped
+
+    pipe.distancer, pipe.renderer = slow("distance", distancer), slow("rendering", renderer)
+    r = pipe(good_frame)
+    assert calls == {"distance": 2, "rendering": 1}
+    assert r.psm1.known and r.psm2.known, r.messages
+    t0 = time.perf_counter()
+    distancer(good_frame.psm2.tip_ecm, good_frame.psm2.rcm_ecm, cloud_ecm=r.vessel_cloud_ecm,
+              T_ecm_preop=r.registration.T_ecm_preop, tracking_ok=True)
+    one_call_ms = (time.perf_counter() - t0) * 1e3
+    # 2 x 30 ms of sleep plus two real distance calls; counted twice it would be over 120 ms
+    assert 2 * delay_s * 1e3 <= r.stage_ms["distance"] < 2 * delay_s * 1e3 + 2 * one_call_ms + 25
+    assert delay_s * 1e3 <= r.stage_ms["rendering"] < 2 * delay_s * 1e3
