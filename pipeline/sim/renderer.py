@@ -114,16 +114,18 @@ class SolidTexture:
         self._tile_v = (1.0 + (k // self.TILES) * tile).astype(np.float32)
 
     def _lookup(self, U: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """Bilinear atlas reads at (U, V) (any equal shapes, float32 px): one ``cv2.remap`` over a 4096-wide
+        grid (remap maps are 2D and at most 32767 px wide)."""
         width = 4096
-        n = len(U)
+        n = U.size
         rows = -(-n // width)
-        pad = rows * width - n
-        if pad:
-            U = np.concatenate([U, np.zeros(pad, np.float32)])
-            V = np.concatenate([V, np.zeros(pad, np.float32)])
-        out = cv2.remap(self._atlas, U.reshape(rows, width), V.reshape(rows, width), cv2.INTER_LINEAR,
+        mapx = np.zeros(rows * width, np.float32)
+        mapy = np.zeros(rows * width, np.float32)
+        mapx[:n] = U.ravel()
+        mapy[:n] = V.ravel()
+        out = cv2.remap(self._atlas, mapx.reshape(rows, width), mapy.reshape(rows, width), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
-        return out.ravel()[:n]
+        return out.ravel()[:n].reshape(U.shape)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         """(N,) float32 noise in [-1, 1] of (N, 3) points (m)."""
@@ -131,20 +133,21 @@ class SolidTexture:
         if len(p) == 0:
             return np.zeros(0, np.float32)
         n = np.float32(self.N)
-        tile = self.N + 2
-        q = p @ self._R_all.T + self._off_all
-        np.mod(q, n, out=q)
-        out = np.zeros(len(p), np.float32)
-        for o, (_, _, weight) in enumerate(self._frames):
-            u, v, z = q[:, 3 * o], q[:, 3 * o + 1], q[:, 3 * o + 2]
-            k0 = z.astype(np.int32)
-            fz = z - k0
-            k1 = k0 + 1
-            k1[k1 == self.N] = 0
-            lut_u, lut_v = self._tile_u, self._tile_v
-            s0 = self._lookup(u + lut_u[k0], v + lut_v[k0])
-            s1 = self._lookup(u + lut_u[k1], v + lut_v[k1])
-            out += weight * (s0 + fz * (s1 - s0))
+        q = p @ self._R_all.T + self._off_all                      # (N, 3 octaves x (u, v, z)) voxels
+        # Wrap into [0, N) (the volume is periodic): floor is several times cheaper than np.mod on float32.
+        q -= n * np.floor(q * np.float32(1.0 / self.N))
+        u, v, z = q[:, 0::3].T, q[:, 1::3].T, q[:, 2::3].T         # (3, N) each
+        k0 = np.minimum(z.astype(np.int32), self.N - 1)            # z slice below (rounding can give N)
+        fz = z - k0
+        k1 = k0 + 1
+        k1[k1 == self.N] = 0
+        # All octaves and both slices in one remap: rows 0-2 slice k0, rows 3-5 slice k1.
+        U = np.concatenate([u + self._tile_u[k0], u + self._tile_u[k1]])
+        V = np.concatenate([v + self._tile_v[k0], v + self._tile_v[k1]])
+        s = self._lookup(U, V)
+        s0, s1 = s[:3], s[3:]
+        weights = np.array([w for _, _, w in self._frames], np.float32)[:, None]
+        out = np.sum(weights * (s0 + fz * (s1 - s0)), axis=0)
         return np.clip(out * self._gain, -1.0, 1.0)
 
 
@@ -183,6 +186,7 @@ class _Scene:
             self.corner_normals = np.zeros((0, 3, 3), np.float32)
             self.material = np.zeros(0, np.int16)
             self.owner = np.zeros(0, np.int16)
+            self._moving = []
             return
         V, F, base = [], [], 0
         for g in self.geoms:
@@ -193,6 +197,12 @@ class _Scene:
         self.corner_normals = np.concatenate([g.corner_normals for g in self.geoms])
         self.material = np.concatenate([g.material for g in self.geoms])
         self.owner = np.concatenate([np.full(len(g.faces), i, np.int16) for i, g in enumerate(self.geoms)])
+        groups: dict[int, tuple[np.ndarray, list[int]]] = {}
+        for i, g in enumerate(self.geoms):
+            if g.T_local_ecm is not None:
+                groups.setdefault(id(g.T_local_ecm), (g.T_local_ecm, []))[1].append(i)
+        self._moving = list(groups.values())
+        """(T_local_ecm, geometry indices) per texture frame other than ecm."""
 
     def cast(self, rays: np.ndarray) -> dict[str, np.ndarray]:
         """Cast (N, 6) float32 rays (origin, unit direction; ecm); t is inf for misses."""
@@ -216,32 +226,37 @@ class _Scene:
         cn = self.corner_normals[gf]
         w1, w2 = uv[:, :1], uv[:, 1:2]
         n = (1.0 - w1 - w2) * cn[:, 0] + w1 * cn[:, 1] + w2 * cn[:, 2]
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        n *= np.where(np.sum(n * d, axis=1, keepdims=True) > 0, -1.0, 1.0).astype(np.float32)
+        # Row-wise dot products via einsum: numpy's axis=1 reductions of (M, 3) arrays cost several times more.
+        n /= np.maximum(np.sqrt(_rowdot(n, n)), 1e-12)[:, None]
+        n *= np.where(_rowdot(n, d) > 0, np.float32(-1.0), np.float32(1.0))[:, None]
         mat = self.material[gf]
-        # Texture in each object's own frame.
+        # Texture in each object's own frame (geometries that move together share one transform).
         local = P
-        moving = [i for i, g in enumerate(self.geoms) if g.T_local_ecm is not None]
-        if moving:
+        if self._moving:
             local = P.copy()
             owner = self.owner[gf]
-            for i in moving:
-                m = owner == i
+            for T_local_ecm, members in self._moving:
+                m = np.isin(owner, members) if len(members) > 1 else owner == members[0]
                 if np.any(m):
-                    local[m] = transform_points(self.geoms[i].T_local_ecm, P[m]).astype(np.float32)
+                    local[m] = transform_points(T_local_ecm, P[m]).astype(np.float32)
         tex = 1.0 + _TEXTURE_AMP[mat] * texture(local)
         L = -P  # light at the ecm origin
-        dist = np.maximum(np.linalg.norm(L, axis=1, keepdims=True), 1e-6)
-        L /= dist
-        diff = np.clip(np.sum(n * L, axis=1, keepdims=True), 0.0, 1.0)
+        dist = np.maximum(np.sqrt(_rowdot(L, L)), 1e-6)
+        L /= dist[:, None]
+        diff = np.clip(_rowdot(n, L), 0.0, 1.0)
         att = np.clip((FALLOFF_REF_M / dist) ** FALLOFF_EXP, *FALLOFF_CLIP).astype(np.float32)
-        col = _ALBEDO[mat] * (tex[:, None] * (AMBIENT + (1.0 - AMBIENT) * diff) * att * EXPOSURE)
+        col = _ALBEDO[mat] * (tex * (AMBIENT + (1.0 - AMBIENT) * diff) * att * EXPOSURE)[:, None]
         if specular:
             H = L - d
-            H /= np.maximum(np.linalg.norm(H, axis=1, keepdims=True), 1e-12)
-            nh = np.clip(np.sum(n * H, axis=1), 0.0, 1.0)
-            col += (255.0 * _SPEC[mat] * nh ** _SHINE[mat])[:, None] * att
+            H /= np.maximum(np.sqrt(_rowdot(H, H)), 1e-12)[:, None]
+            nh = np.clip(_rowdot(n, H), 0.0, 1.0)
+            col += (255.0 * _SPEC[mat] * nh ** _SHINE[mat] * att)[:, None]
         return col.astype(np.float32)
+
+
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M,) dot products of the rows of two (M, 3) arrays."""
+    return np.einsum("ij,ij->i", a, b)
 
 
 # ----------------------------------------------------------------------------- cameras
@@ -572,14 +587,18 @@ class StereoRenderer:
                     col += noise[p // w, p % w]
                 out.reshape(-1, 3)[p] = np.clip(np.rint(col), 0, 255).astype(np.uint8)
             return out
-        acc = None
+        subs = []
         for view, dyn in zip(views, dyns):
             img = view.colour.copy()
             pix, hit, sel, rays, _ = self._dynamic_hits(dyn, eye, view.t)
             if len(sel):
                 img.reshape(-1, 3)[pix[sel]] = dyn.scene.shade(hit, sel, rays, self.texture, specular=self.sim.specular)
-            acc = img if acc is None else acc + img
-        acc /= np.float32(len(states))
+            subs.append(img)
+        acc = np.sum(subs, axis=0, dtype=np.float32) / np.float32(len(subs))
+        # Where every sub-frame agrees (all but the moving parts) keep the value itself: (3 c) / 3 need not be
+        # c in float32, and the blurred frame must match the sharp one wherever nothing moved.
+        same = np.all([np.all(img == subs[0], axis=2) for img in subs[1:]], axis=0)
+        acc[same] = subs[0][same]
         return cv2.add(acc, noise if noise is not None else np.zeros_like(acc), dtype=cv2.CV_8U)
 
     def _truth(self, state: TaskState, dyn: _Dynamic) -> TruthImages:
