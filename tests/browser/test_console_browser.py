@@ -327,8 +327,21 @@ def test_surgeon_view_control_modality_and_stereo(browser, fake_console):
     snap = measure([page], 2.0)[0]
     _report("surgeon mono (AR)", snap)
     assert snap["video"]["sides"]["left"]["plain"] is False and snap["gauges"]["psm2"]["mm"] is not None
-    assert page.locator("#eye-left .hud.left .gauge").is_visible()
+    # A fresh reading: the page's dial steps aside for the dial burnt into the image (the same frame's value)...
+    dial = page.locator("#eye-left .hud.left .gauge")
+    assert dial.get_attribute("data-state") == "image" and not dial.is_visible()
     page.screenshot(path=str(ARTIFACTS / "surgeon_test.png"))
+    # ...and covers it with NO DATA once the frames stop (pause), within stale_ms and the 50 ms check.
+    import httpx
+
+    assert httpx.post(fake_console.url + "/api/pause", timeout=5).status_code == 200
+    wait_js(page, "window.safearStats.gauges.psm2.mm === null && window.safearStats.stale.left",
+            STALE_MS / 1000 + 1.0, 0.02)
+    assert dial.get_attribute("data-state") == "nodata" and dial.is_visible()
+    assert "NO DATA" in dial.locator(".dial-value").text_content()
+    assert httpx.post(fake_console.url + "/api/resume", timeout=5).status_code == 200
+    wait_js(page, "window.safearStats.gauges.psm2.mm !== null && !window.safearStats.stale.left")
+    assert dial.get_attribute("data-state") == "image"
 
     import httpx
 

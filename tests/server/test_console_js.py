@@ -125,3 +125,44 @@ def test_paint_sync_runs_updates_with_the_video_and_urgent_changes_at_once():
     assert [t for t in panels if t < 1000] == frames[::4]  # every 4th frame at 15 fps
     assert [t for t in panels if t >= 1000] == [1050, 1300]  # then on its own 250 ms period (last: 800)
     assert out["runs"] == {"video": 15 + 4, "timer": 6 + 2, "urgent": 1}
+
+
+def test_gauge_dom_writes_dial_over_the_image_and_bar():
+    """gauges.js against a minimal fake DOM that counts writes. A dial over the image's own dial
+    (``imageShowsValue``) touches the DOM only when it changes between the image's value and NO DATA, never
+    per value; a bar gauge scales its fill (transform, no layout) and keeps its text."""
+    gauges = (WEB_DIR / "js" / "gauges.js").as_uri()
+    out = run_module(f"""
+        let writes = 0;
+        const el = () => {{
+          const e = {{ _t: "", _s: {{}}, _a: {{}}, title: "",
+            classList: {{ set: new Set(), toggle(c, on) {{ const had = this.set.has(c); if (on === undefined) on = !had;
+              if (on !== had) {{ writes += 1; on ? this.set.add(c) : this.set.delete(c); }} }}, add(c) {{ this.toggle(c, true); }},
+              contains(c) {{ return this.set.has(c); }} }},
+            setAttribute(k, v) {{ writes += 1; this._a[k] = v; }},
+            querySelector: () => e, }};
+          e.dataset = new Proxy({{}}, {{ set(o, k, v) {{ writes += 1; o[k] = v; return true; }} }});
+          e.style = new Proxy({{}}, {{ set(o, k, v) {{ writes += 1; o[k] = v; return true; }} }});
+          Object.defineProperty(e, "textContent", {{ get() {{ return this._t; }}, set(v) {{ writes += 1; this._t = v; }} }});
+          Object.defineProperty(e, "innerHTML", {{ set(v) {{}} }});
+          return e;
+        }};
+        const {{ Gauge }} = await import("{gauges}");
+        const root = el();
+        const dial = new Gauge(root, {{ label: "L", variant: "dial", imageShowsValue: true }});
+        const w0 = writes;
+        dial.show(12.3); const afterFirst = writes - w0; const state1 = root.dataset.state;
+        dial.show(12.4); dial.show(40.0); dial.show(3.0); const perValue = writes - w0 - afterFirst;
+        dial.show(null, "stale (250 ms)");
+        const noData = [root.dataset.state, root.classList.contains("nodata"), root.classList.contains("from-image"), root._t];
+        dial.show(20.0);
+        const back = [root.dataset.state, root.classList.contains("from-image"), dial.value];
+        const bar = new Gauge(el(), {{ label: "B", scaleMm: 60 }});
+        bar.show(15.0);
+        return {{ afterFirst, state1, perValue, noData, back, fill: bar.fillEl.style.transform, text: bar.valueEl._t }};
+    """)
+    assert out["state1"] == "image" and out["afterFirst"] > 0
+    assert out["perValue"] == 0  # no DOM write per value while the image shows it
+    assert out["noData"] == ["nodata", True, False, "NO DATA"]
+    assert out["back"] == ["image", True, 20.0]
+    assert out["fill"] == "scaleX(0.250)" and out["text"] == "1.5 cm"

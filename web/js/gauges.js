@@ -9,10 +9,16 @@ export class Gauge {
    * @param {{label: string, variant?: "bar"|"dial", scaleMm?: number, riskMm?: number, warnMm?: number, dangerMm?: number}} opts
    * "bar": a horizontal bar (operator console); "dial": a semicircular dial like the one burnt into the overlay
    * (surgeon view, laid exactly over it).
+   * `imageShowsValue`: the image under the gauge already shows the value (the surgeon view's dial lies over the
+   * dial the pipeline burnt into the very frame on screen). A known value then hides this gauge, so the image's
+   * own dial shows through, always in step with the image; the gauge appears only to show NO DATA over it. It
+   * touches the DOM only when it changes between the two, not with every value: each DOM change costs the
+   * browser a style, layout and paint pass, which at frame rate was the surgeon view's largest cost.
    */
-  constructor(root, { label, variant = "bar", scaleMm = 60, riskMm = 30, warnMm = 10, dangerMm = 5 }) {
+  constructor(root, { label, variant = "bar", scaleMm = 60, riskMm = 30, warnMm = 10, dangerMm = 5, imageShowsValue = false }) {
     this.root = root;
     this.variant = variant;
+    this.imageShowsValue = imageShowsValue;
     this.scaleMm = scaleMm;
     this.riskMm = riskMm;
     this.warnMm = warnMm;
@@ -87,25 +93,38 @@ export class Gauge {
   show(mm, reason = null) {
     const known = mm !== null && mm !== undefined && Number.isFinite(mm);
     const state = known ? this.level(mm) : "nodata";
-    const width = known ? `${(100 * Math.max(0, Math.min(1, mm / this.scaleMm))).toFixed(1)}%` : "0%";
+    const frac = known ? Math.max(0, Math.min(1, mm / this.scaleMm)) : 0;
+    const width = frac.toFixed(3); // the bar's fill fraction (1/1000 of the scale: below a pixel)
     const text = !known ? "NO DATA" : mm > this.scaleMm ? `> ${(this.scaleMm / 10).toFixed(1)} cm` : `${(mm / 10).toFixed(1)} cm`;
     const title = known ? "" : `NO DATA: ${reason || "unknown"}`;
-    // Touch the DOM only for what changed (this runs at 20 Hz per gauge).
+    this.value = known ? mm : null;
+    if (this.imageShowsValue) {
+      const shown = known ? "image" : "nodata";
+      if (shown !== this.last.state) {
+        this.root.classList.toggle("nodata", !known);
+        this.root.classList.toggle("from-image", known);
+        this.root.dataset.state = shown;
+        this.valueEl.textContent = known ? "" : "NO DATA";
+      }
+      if (title !== this.last.title) this.root.title = title;
+      this.last = { state: shown, title };
+      return;
+    }
+    // Touch the DOM only for what changed (this runs with every video frame).
     if (state !== this.last.state) {
       this.root.classList.toggle("nodata", !known);
       this.root.dataset.state = state;
     }
     if (width !== this.last.width) {
-      if (this.fillEl) this.fillEl.style.width = width;
+      if (this.fillEl) this.fillEl.style.transform = `scaleX(${width})`;
       if (this.needleEl) {
-        const deg = known ? 180 * Math.max(0, Math.min(1, mm / this.scaleMm)) - 90 : 0;
+        const deg = known ? 180 * frac - 90 : 0;
         this.needleEl.setAttribute("transform", `rotate(${deg.toFixed(1)} ${this.dialCentre[0]} ${this.dialCentre[1]})`);
       }
     }
     if (text !== this.last.text) this.valueEl.textContent = text;
     if (title !== this.last.title) this.root.title = title;
     this.last = { state, width, text, title };
-    this.value = known ? mm : null;
   }
 
   level(mm) {

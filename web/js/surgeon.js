@@ -27,7 +27,12 @@ const monoEye = params.get("eye") === "right" ? "right" : "left";
 
 const cfg = await loadConfig();
 const staleMs = cfg.stale_ms;
-const gaugeOpts = { scaleMm: cfg.gauge.scale_mm, riskMm: cfg.gauge.risk_mm, warnMm: cfg.gauge.warn_mm, dangerMm: cfg.gauge.danger_mm };
+// The dials lie over the ones burnt into the overlay: a fresh reading lets the image's own dial show (in step
+// with the image, and no DOM change per frame), the page's dial covers it with NO DATA (gauges.js).
+const gaugeOpts = {
+  scaleMm: cfg.gauge.scale_mm, riskMm: cfg.gauge.risk_mm, warnMm: cfg.gauge.warn_mm, dangerMm: cfg.gauge.danger_mm,
+  imageShowsValue: true,
+};
 const figures = { left: $("eye-left"), right: $("eye-right") };
 const gauges = [];
 for (const fig of Object.values(figures)) {
