@@ -6,7 +6,8 @@ const SVG = "http://www.w3.org/2000/svg";
 export class Gauge {
   /**
    * @param {HTMLElement} root
-   * @param {{label: string, variant?: "bar"|"dial", scaleMm?: number, riskMm?: number, warnMm?: number, dangerMm?: number}} opts
+   * @param {{label: string, variant?: "bar"|"dial", scaleMm?: number, riskMm?: number, warnMm?: number, dangerMm?: number,
+   *          imageShowsValue?: boolean}} opts
    * "bar": a horizontal bar (operator console); "dial": a semicircular dial like the one burnt into the overlay
    * (surgeon view, laid exactly over it).
    * `imageShowsValue`: the image under the gauge already shows the value (the surgeon view's dial lies over the
