@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
@@ -63,7 +63,14 @@ class IgtlConfig(BaseModel):
     host: str = "127.0.0.1"
     """Interface to listen on; "0.0.0.0" to let a Slicer on another machine connect."""
     port: int = 18944
-    """OpenIGTLink's registered port (Slicer's default)."""
+    """OpenIGTLink's registered port (Slicer's default); 0 = any free port."""
+    coordinates: Literal["LPS", "RAS"] = "LPS"
+    """The anatomical convention SafeAR's frames (ECM and the pre-op model file's frame) are read in. Slicer's
+    scene is RAS and OpenIGTLinkIF puts every received coordinate straight into it; "LPS" (Slicer's model
+    files since 4.11) negates x and y of every transform, point, polydata and image on the wire, so a model
+    Slicer saved (SPACE=LPS) arrives where Slicer had it; "RAS" sends coordinates unchanged (docs/slicer.md)."""
+    overlay_image: bool = False
+    """Also send the left eye's AR overlay as an IMAGE (RGB, 1 mm per pixel; ~0.7 MB per frame at 640x360)."""
 
     @field_validator("port")
     @classmethod

@@ -598,10 +598,10 @@ def serve(
     port = port or cfg.server.port
     build = build_web.ensure_built()
     policy = make_policy(cfg, host)
-    viser_server = viser.ViserServer(host="127.0.0.1", port=cfg.server.viser_port, label="SafeAR", verbose=False)
     pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides) if matrix_overrides else None
     loop = PerceptionLoop(cfg, source, pipeline_factory=pipeline_factory)
-    igtl = attach_igtl(loop, cfg)  # None unless [igtl] enabled
+    igtl = attach_igtl(loop, cfg)  # None unless [igtl] enabled; a busy port raises IgtlError before anything starts
+    viser_server = viser.ViserServer(host="127.0.0.1", port=cfg.server.viser_port, label="SafeAR", verbose=False)
     try:
         scene = Scene3D(viser_server, cfg)
         loop.add_context_listener(scene.set_context)

@@ -32,6 +32,12 @@ def _add_source_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hand-hand", type=Path, default=None, help="JSON 4x4 T_psm2_psm1, metres (overrides calibration)")
 
 
+def _add_igtl(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--igtl", nargs="?", type=int, const=-1, default=None, metavar="PORT",
+                   help="stream to 3D Slicer over OpenIGTLink (docs/slicer.md) on PORT (default: [igtl] port, "
+                        "18944; 0 = any free port); without the flag: [igtl] enabled (default false)")
+
+
 def _load_cfg(args: argparse.Namespace, overrides: dict[str, Any] | None = None):
     from pipeline.config import load_config
 
@@ -40,6 +46,11 @@ def _load_cfg(args: argparse.Namespace, overrides: dict[str, Any] | None = None)
         overrides.setdefault("camera", {})["calibration"] = str(args.calibration)
     if getattr(args, "preop", None):
         overrides.setdefault("registration", {})["preop_mesh"] = str(args.preop)
+    if getattr(args, "igtl", None) is not None:  # --igtl [PORT]; the flag alone (-1) keeps [igtl] port
+        igtl = overrides.setdefault("igtl", {})
+        igtl["enabled"] = True
+        if args.igtl >= 0:
+            igtl["port"] = args.igtl
     return load_config(args.config, overrides)
 
 
@@ -113,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="bind address (default from config: 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default from config: 8000)")
     _add_source_overrides(p)
+    _add_igtl(p)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("run", help="run the pipeline headless and write videos, frames.parquet and summary.json")
@@ -127,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluation replay: no AR rendering, no overlay videos (frames.parquet and summary only)")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_igtl(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("bench", help="throughput at 640x360: SafeAR default vs paper-faithful configuration")
@@ -186,10 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.sources import SourceError
     from pipeline.sources.overrides import OverrideError
     from pipeline.sources.ros_common import RosSourceError
+    from server.igtl import IgtlError
 
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, SourceError, RosSourceError, OverrideError, PreopError) as exc:
+    except (ConfigError, SourceError, RosSourceError, OverrideError, PreopError, IgtlError) as exc:
         print(f"safear: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,41 +1,60 @@
-"""OpenIGTLink output to 3D Slicer (OpenIGTLinkIF connects here as a client; docs/ros.md).
+"""OpenIGTLink output to 3D Slicer (OpenIGTLinkIF connects here as a client; docs/slicer.md).
 
-What each frame sends (device names as they appear in Slicer's scene):
+What each frame sends (device names as they appear in Slicer's scene; lengths in mm):
 
-==================  ==========  ==============================================================================
-device              type        content
-==================  ==========  ==============================================================================
-``PreopModel``      POLYDATA    the pre-op vessel model in its own frame, mm; once per connection (first)
-``PreopToECM``      TRANSFORM   the registration ``T_ecm_preop`` (maps model points into ECM), mm
-``PSM1ToECM``       TRANSFORM   instrument tip frame in ECM: origin at the (hand-hand corrected) tip, z along
-``PSM2ToECM``                   the shaft from the RCM to the tip (FrameResult carries the axis, not the roll)
-``ClosestPoints``   POINT       ``PSM1_instrument``/``PSM1_vessel``/``PSM2_instrument``/``PSM2_vessel``, ECM, mm
-``PSM1Distance``    STRING      surface-to-surface distance in mm, ``"%.2f"``; ``"nan"`` when unknown
-``PSM2Distance``    STRING
-``SafeARStatus``    STRING      the frame's status flags (``"OK"`` or e.g. ``"STALE|TRACKING_LOST"``)
-==================  ==========  ==============================================================================
+====================  ==========  ============================================================================
+device                type        content
+====================  ==========  ============================================================================
+``PreopModel``        POLYDATA    the pre-op vessel model in its own frame; once per connection (first)
+``PreopToECM``        TRANSFORM   the registration ``T_ecm_preop`` (maps model points into ECM)
+``PSM1ToECM``         TRANSFORM   instrument tip frame in ECM: origin at the (hand-hand corrected) tip, z along
+``PSM2ToECM``                     the shaft from the RCM to the tip (FrameResult carries the axis, not the roll)
+``ClosestPoints``     POINT       always 4 points, in this order: ``PSM1_instrument``, ``PSM1_vessel``,
+                                  ``PSM2_instrument``, ``PSM2_vessel`` (ECM); an unknown one is NaN, alpha 0,
+                                  group ``NO_DATA``
+``PSM1DistanceMm``    TRANSFORM   the distance as a number: identity rotation, translation (d, 0, 0) with d the
+``PSM2DistanceMm``                surface-to-surface distance in mm, NaN when unknown (not a pose: no convention)
+``PSM1Distance``      STRING      the same distance as text, ``"%.2f"``; ``"nan"`` when unknown
+``PSM2Distance``      STRING
+``SafeARStatus``      STRING      the frame's status flags (``"OK"`` or e.g. ``"STALE|TRACKING_LOST"``)
+``EndoscopeOverlay``  IMAGE       opt-in (``[igtl] overlay_image``): the left eye's AR overlay, RGB uint8
+====================  ==========  ============================================================================
+
+Frame convention (``[igtl] coordinates``). Slicer's scene is RAS, and OpenIGTLinkIF copies the coordinates of a
+TRANSFORM, POINT, POLYDATA or IMAGE message into it unchanged (OpenIGTLinkIO's converters apply no basis
+change), so whatever goes on the wire is RAS. SafeAR's own frames (ECM: x right, y down, z along the view; the
+pre-op model file's frame) carry no anatomical labels; ``coordinates`` declares them. ``"LPS"`` (default): they
+are read as LPS, the convention Slicer writes model files in (since 4.11, ``SPACE=LPS`` in the header), and
+every coordinate is mapped to RAS by ``B = diag(-1, -1, 1)`` before sending: points ``B p``, transforms between
+two SafeAR frames ``B T B`` (B is its own inverse, and a rotation, so rigid stays rigid). A model that Slicer
+saved and SafeAR loaded as ``--preop`` then arrives exactly where it was in Slicer, and ``PreopToECM`` applied
+to ``PreopModel`` lands on the ECM points (``B T B B v = B T v``). ``"RAS"``: coordinates go out unchanged,
+for models saved in RAS. ``model_space`` reads the ``SPACE=`` a model file declares; a mismatch is warned of.
 
 Units: SafeAR works in metres; Slicer in millimetres. Every translation and point is multiplied by 1000
-(``M_TO_MM``); rotations are unchanged. Axes are ECM's (x right, y down, z along the view) sent as they are:
-Slicer reads them as its own RAS axes, which is a rigid relabelling, so distances and the model-to-instrument
-geometry are exact; put the model under ``PreopToECM`` in Slicer's Data module to see it registered.
+(``M_TO_MM``); rotations are unchanged.
 
 Transport: a small threaded TCP server (one thread per client) that packs messages with ``pyigtl``'s message
 classes. pyigtl's own ``OpenIGTLinkServer`` is not used: it serves one client, installs SIGINT/SIGTERM
 handlers (which fails outside the main thread and would override uvicorn's), has no hook to send the model when
 a client connects, and blocks ``send_message`` until a client appears. ``publish`` never blocks: each client keeps
-only the newest frame's batch (a slow client skips frames rather than building a backlog).
+only the newest frame's batch (a slow client skips frames rather than building a backlog). A port that cannot
+be bound is an ``IgtlError`` at start (the CLI exits 2): output the user asked for never goes missing silently.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import re
 import select
 import socket
 import struct
 import threading
 import time
-from typing import Any
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import pyigtl
@@ -47,6 +66,80 @@ log = logging.getLogger(__name__)
 
 M_TO_MM = 1000.0
 DEFAULT_PORT = 18944
+Coordinates = Literal["LPS", "RAS"]
+POINT_NAMES = ("PSM1_instrument", "PSM1_vessel", "PSM2_instrument", "PSM2_vessel")
+"""``ClosestPoints``' fixed order (an unknown point keeps its slot, NaN)."""
+OVERLAY_MM_PER_PIXEL = 1.0
+"""``EndoscopeOverlay`` pixel spacing: the image is a 2D view, not a calibrated plane in the scene."""
+
+
+class IgtlError(RuntimeError):
+    """The OpenIGTLink server cannot start (port in use, interface not available)."""
+
+
+@dataclass(frozen=True)
+class WireFrame:
+    """SafeAR coordinates (metres, a declared convention) -> the wire's (millimetres, Slicer's RAS).
+
+    ``basis`` is B = diag(-1, -1, 1) for ``"LPS"`` and the identity for ``"RAS"`` (see the module docstring)."""
+
+    coordinates: Coordinates = "LPS"
+
+    def __post_init__(self) -> None:
+        if self.coordinates not in ("LPS", "RAS"):
+            raise ValueError(f"coordinates must be 'LPS' or 'RAS', got {self.coordinates!r}")
+
+    @property
+    def basis(self) -> np.ndarray:
+        """(3, 3) declared convention -> RAS."""
+        return np.diag([-1.0, -1.0, 1.0]) if self.coordinates == "LPS" else np.eye(3)
+
+    def points(self, p_m: np.ndarray) -> np.ndarray:
+        """(..., 3) m in a SafeAR frame -> (..., 3) float64 mm, RAS (NaN stays NaN)."""
+        return (np.asarray(p_m, np.float64) @ self.basis.T) * M_TO_MM
+
+    def transform(self, T_a_b: np.ndarray) -> np.ndarray:
+        """(4, 4) T_a_b between two SafeAR frames, m -> the same map between their RAS images, mm."""
+        B = np.eye(4)
+        B[:3, :3] = self.basis
+        T = B @ np.asarray(T_a_b, np.float64) @ B
+        T[:3, 3] *= M_TO_MM
+        return T
+
+    def image_matrix(self, *, mm_per_pixel: float = OVERLAY_MM_PER_PIXEL) -> np.ndarray:
+        """(4, 4) IJK -> RAS mm of an image whose column i runs along SafeAR's x and row j along y (as the
+        camera's do), corner pixel at the origin. Under "LPS" it reads upright in Slicer's axial view."""
+        M = np.eye(4)
+        M[:3, :3] = self.basis * mm_per_pixel
+        return M
+
+
+_SPACE_RE = re.compile(rb"SPACE\s*=\s*(RAS|LPS)", re.IGNORECASE)
+
+
+def model_space(path: str | Path | None) -> Coordinates | None:
+    """The convention a model file declares (Slicer writes ``SPACE=LPS``/``SPACE=RAS`` into STL/OBJ/PLY/VTK
+    headers), or None when the file says nothing or cannot be read. Reads the first 4 KiB only."""
+    if not path:
+        return None
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None
+    m = _SPACE_RE.search(head)
+    return m.group(1).decode().upper() if m else None  # type: ignore[return-value]
+
+
+def check_model_space(path: str | Path | None, coordinates: Coordinates) -> str | None:
+    """A warning (logged and returned) when the model file declares another convention than ``coordinates``."""
+    declared = model_space(path)
+    if declared is None or declared == coordinates:
+        return None
+    msg = (f"igtl: the pre-op model {path} declares SPACE={declared} but [igtl] coordinates = {coordinates!r}: "
+           f"Slicer will show it mirrored in x and y; set [igtl] coordinates = \"{declared}\"")
+    log.warning(msg)
+    return msg
 
 
 class PolyDataMessage(pyigtl.PolyDataMessage):
@@ -89,8 +182,11 @@ def register_polydata_decoder() -> None:
     pyigtl.messages.message_type_to_class_constructor["POLYDATA"] = PolyDataMessage
 
 
-def model_message(vertices: np.ndarray, faces: np.ndarray, *, device_name: str = "PreopModel") -> PolyDataMessage:
-    """POLYDATA of a triangle mesh. vertices: (N, 3) m, preop frame (sent in mm); faces: (M, 3) int."""
+def model_message(vertices: np.ndarray, faces: np.ndarray, *, coordinates: Coordinates = "LPS",
+                  device_name: str = "PreopModel") -> PolyDataMessage:
+    """POLYDATA of a triangle mesh. vertices: (N, 3) m, preop frame (sent in mm, RAS); faces: (M, 3) int.
+
+    B = diag(-1, -1, 1) is a rotation, so the faces' winding (outward normals) is kept as it is."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
@@ -98,13 +194,8 @@ def model_message(vertices: np.ndarray, faces: np.ndarray, *, device_name: str =
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError("model: a face indexes a vertex that does not exist")
     cells = np.concatenate([np.full((len(f), 1), 3, np.int64), f], axis=1).ravel().astype(np.uint32)
-    return PolyDataMessage(points=(v * M_TO_MM).astype(np.float32), polygons=cells, device_name=device_name)
-
-
-def _mm_transform(T_m: np.ndarray) -> np.ndarray:
-    T = np.array(T_m, np.float64, copy=True)
-    T[:3, 3] *= M_TO_MM
-    return T
+    points = WireFrame(coordinates).points(v).astype(np.float32)
+    return PolyDataMessage(points=points, polygons=cells, device_name=device_name)
 
 
 def axis_frame(tip_ecm: np.ndarray, rcm_ecm: np.ndarray) -> np.ndarray:
@@ -127,36 +218,66 @@ def format_distance_mm(distance_m: float) -> str:
     return f"{distance_m * M_TO_MM:.2f}" if np.isfinite(distance_m) else "nan"
 
 
+def distance_matrix(distance_m: float) -> np.ndarray:
+    """The TRANSFORM payload of a distance: identity rotation, translation (d mm, 0, 0); NaN when unknown."""
+    T = np.eye(4)
+    T[0, 3] = distance_m * M_TO_MM if np.isfinite(distance_m) else np.nan
+    return T
+
+
 _POINT_RGBA = {"instrument": (255, 255, 0, 255), "vessel": (255, 0, 255, 255)}
+_UNKNOWN_GROUP = "NO_DATA"
 
 
-def frame_messages(result: FrameResult) -> list[pyigtl.MessageBase]:
-    """Everything one frame sends (see the module docstring), in mm."""
+def _closest_points(result: FrameResult, wire: WireFrame, stamp: float) -> pyigtl.PointMessage:
+    positions, colours, groups = [], [], []
+    for d in (result.psm1, result.psm2):
+        for what, p in (("instrument", d.point_on_instrument_ecm), ("vessel", d.point_on_vessel_ecm)):
+            known = p is not None and np.shape(p) == (3,) and bool(np.all(np.isfinite(p)))
+            positions.append(wire.points(p) if known else np.full(3, np.nan))
+            r, g, b, _ = _POINT_RGBA[what]
+            colours.append((r, g, b, 255 if known else 0))
+            groups.append("closest" if known else _UNKNOWN_GROUP)
+    return pyigtl.PointMessage(positions=np.asarray(positions, np.float32), names=list(POINT_NAMES),
+                               rgba_colors=colours, groups=groups, timestamp=stamp, device_name="ClosestPoints")
+
+
+def overlay_message(overlay_bgr: np.ndarray, *, coordinates: Coordinates = "LPS", stamp: float | None = None,
+                    device_name: str = "EndoscopeOverlay") -> pyigtl.ImageMessage:
+    """IMAGE of an (h, w, 3) BGR uint8 overlay: sent RGB (Slicer's vector volume), one slice, the IJK -> RAS
+    matrix of ``WireFrame.image_matrix`` (flagged RAS, as OpenIGTLinkIF reads it)."""
+    img = np.asarray(overlay_bgr)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"overlay: expected (h, w, 3) uint8 BGR, got {img.shape} {img.dtype}")
+    rgb = np.ascontiguousarray(img[None, :, :, ::-1])  # (k=1, j=rows, i=columns, RGB)
+    return pyigtl.ImageMessage(rgb, ijk_to_world_matrix=WireFrame(coordinates).image_matrix(),
+                               world_coordinate_system="ras", timestamp=stamp, device_name=device_name)
+
+
+def frame_messages(result: FrameResult, *, coordinates: Coordinates = "LPS",
+                   overlay_image: bool = False) -> list[pyigtl.MessageBase]:
+    """Everything one frame sends (see the module docstring), in mm, Slicer's RAS under ``coordinates``."""
+    wire = WireFrame(coordinates)
     stamp = float(result.stamp_s)
     msgs: list[pyigtl.MessageBase] = []
     T = result.registration.T_ecm_preop
     if T is not None:
-        msgs.append(pyigtl.TransformMessage(_mm_transform(T), timestamp=stamp, device_name="PreopToECM"))
-    names, positions, colours = [], [], []
+        msgs.append(pyigtl.TransformMessage(wire.transform(T), timestamp=stamp, device_name="PreopToECM"))
     for arm, d in (("PSM1", result.psm1), ("PSM2", result.psm2)):
         d: InstrumentDistance
         if d.tip_ecm is not None and d.rcm_ecm is not None:
-            msgs.append(pyigtl.TransformMessage(_mm_transform(axis_frame(d.tip_ecm, d.rcm_ecm)), timestamp=stamp,
+            msgs.append(pyigtl.TransformMessage(wire.transform(axis_frame(d.tip_ecm, d.rcm_ecm)), timestamp=stamp,
                                                 device_name=f"{arm}ToECM"))
-        for what, p in (("instrument", d.point_on_instrument_ecm), ("vessel", d.point_on_vessel_ecm)):
-            if p is not None and np.all(np.isfinite(p)):
-                names.append(f"{arm}_{what}")
-                positions.append(np.asarray(p, np.float64) * M_TO_MM)
-                colours.append(_POINT_RGBA[what])
-    if positions:
-        msgs.append(pyigtl.PointMessage(positions=np.asarray(positions, np.float32), names=names,
-                                        rgba_colors=colours, timestamp=stamp, device_name="ClosestPoints"))
-    msgs.append(pyigtl.StringMessage(format_distance_mm(result.psm1.distance_m), timestamp=stamp,
-                                     device_name="PSM1Distance"))
-    msgs.append(pyigtl.StringMessage(format_distance_mm(result.psm2.distance_m), timestamp=stamp,
-                                     device_name="PSM2Distance"))
+    msgs.append(_closest_points(result, wire, stamp))
+    for arm, d in (("PSM1", result.psm1), ("PSM2", result.psm2)):
+        msgs.append(pyigtl.TransformMessage(distance_matrix(d.distance_m), timestamp=stamp,
+                                            device_name=f"{arm}DistanceMm"))
+        msgs.append(pyigtl.StringMessage(format_distance_mm(d.distance_m), timestamp=stamp,
+                                         device_name=f"{arm}Distance"))
     status = "|".join(result.status.names()) or "OK"
     msgs.append(pyigtl.StringMessage(status, timestamp=stamp, device_name="SafeARStatus"))
+    if overlay_image and result.overlay_left is not None:
+        msgs.append(overlay_message(result.overlay_left, coordinates=coordinates, stamp=stamp))
     return msgs
 
 
@@ -245,36 +366,56 @@ class IgtlPublisher:
         preop_vertices, preop_faces: the pre-op model (m, preop frame) sent as POLYDATA to each new client;
             None to send no model.
         host: interface to listen on.
+        coordinates: the convention SafeAR's frames are declared in ("LPS" | "RAS"; module docstring).
+        overlay_image: also send the left overlay as IMAGE ``EndoscopeOverlay``.
+    Raises:
+        IgtlError: the port is in use or the interface cannot be bound.
     """
 
     def __init__(self, port: int = DEFAULT_PORT, preop_vertices: np.ndarray | None = None,
-                 preop_faces: np.ndarray | None = None, *, host: str = "127.0.0.1"):
+                 preop_faces: np.ndarray | None = None, *, host: str = "127.0.0.1",
+                 coordinates: Coordinates = "LPS", overlay_image: bool = False):
+        self.wire = WireFrame(coordinates)
+        self.overlay_image = bool(overlay_image)
         self._lock = threading.Lock()
         self._clients: list[_Client] = []
         self._model_bytes: bytes | None = None
         self._last_batch: bytes | None = None
         self.published = 0
         self.set_model(preop_vertices, preop_faces)
-        self._server = socket.create_server((host, int(port)), backlog=8)
+        try:
+            self._server = socket.create_server((host, int(port)), backlog=8)
+        except OSError as exc:
+            why = "is in use" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror or exc})"
+            raise IgtlError(
+                f"OpenIGTLink port {host}:{int(port)} {why}: stop what holds it, or pick another port with "
+                f"--igtl PORT / [igtl] port (0 = any free port)"
+            ) from exc
         self._server.settimeout(0.25)
         self.host = host
         self.port = int(self._server.getsockname()[1])
         self._stop = threading.Event()
         self._accept_thread = threading.Thread(target=self._accept_loop, daemon=True, name="igtl-accept")
         self._accept_thread.start()
-        log.info("igtl: OpenIGTLink server on %s:%d", host, self.port)
+        log.info("igtl: OpenIGTLink server on %s:%d (%s)", host, self.port, coordinates)
+
+    @property
+    def coordinates(self) -> Coordinates:
+        return self.wire.coordinates
 
     @classmethod
     def from_config(cls, cfg: IgtlConfig, preop_vertices: np.ndarray | None = None,
                     preop_faces: np.ndarray | None = None) -> "IgtlPublisher":
-        return cls(cfg.port, preop_vertices, preop_faces, host=cfg.host)
+        return cls(cfg.port, preop_vertices, preop_faces, host=cfg.host, coordinates=cfg.coordinates,
+                   overlay_image=cfg.overlay_image)
 
     def set_model(self, vertices: np.ndarray | None, faces: np.ndarray | None) -> None:
         """Replace the pre-op model; it is sent to clients that connect from now on."""
         if vertices is None or faces is None:
             self._model_bytes = None
             return
-        self._model_bytes = model_message(vertices, faces, device_name="PreopModel").pack()
+        self._model_bytes = model_message(vertices, faces, coordinates=self.coordinates,
+                                          device_name="PreopModel").pack()
 
     def resend_model(self) -> None:
         """Send the current model to the clients already connected (after a source switch)."""
@@ -316,7 +457,8 @@ class IgtlPublisher:
 
     def publish(self, result: FrameResult) -> int:
         """Send one frame's transforms, points and distances; returns the number of clients it went to."""
-        batch = b"".join(m.pack() for m in frame_messages(result))
+        msgs = frame_messages(result, coordinates=self.coordinates, overlay_image=self.overlay_image)
+        batch = b"".join(m.pack() for m in msgs)
         with self._lock:
             self._last_batch = batch
             clients = list(self._clients)
@@ -360,18 +502,14 @@ def wait_for_clients(publisher: IgtlPublisher, n: int = 1, timeout_s: float = 5.
 def start_igtl(cfg: Any, preop: Any = None) -> IgtlPublisher | None:
     """The server ``safear run`` publishes to when ``[igtl] enabled = true`` (else None).
 
-    ``cfg``: the SafeARConfig (its ``igtl`` section); ``preop``: a ``PreopModel`` (``.vertices`` m, ``.faces``)
-    or None. A port already in use is logged and gives None: the run goes on without Slicer output."""
+    ``cfg``: the SafeARConfig (its ``igtl`` section); ``preop``: a ``PreopModel`` (``.vertices`` m, ``.faces``,
+    ``.source`` the file, whose declared ``SPACE=`` is checked against ``[igtl] coordinates``) or None.
+    Raises ``IgtlError`` when the port cannot be bound: the user asked for Slicer output."""
     igtl = getattr(cfg, "igtl", None)
     if igtl is None or not igtl.enabled:
         return None
-    vertices = getattr(preop, "vertices", None)
-    faces = getattr(preop, "faces", None)
-    try:
-        return IgtlPublisher.from_config(igtl, vertices, faces)
-    except OSError as exc:
-        log.error("igtl: cannot listen on %s:%d (%s): no OpenIGTLink output", igtl.host, igtl.port, exc)
-        return None
+    check_model_space(getattr(preop, "source", None), igtl.coordinates)
+    return IgtlPublisher.from_config(igtl, getattr(preop, "vertices", None), getattr(preop, "faces", None))
 
 
 def attach_igtl(loop: Any, cfg: Any) -> IgtlPublisher | None:
@@ -380,12 +518,14 @@ def attach_igtl(loop: Any, cfg: Any) -> IgtlPublisher | None:
     ``loop`` is a ``server.engine.PerceptionLoop`` (anything with ``add_context_listener(fn(ctx))`` and
     ``add_observer(fn(result), name=)``): each new source/pipeline replaces the model sent to new clients (and
     re-sends it to connected ones), every frame result is published on the observer's own thread. The caller
-    closes the publisher when the loop stops. None when disabled or the port is taken (logged)."""
+    closes the publisher when the loop stops. None when disabled; ``IgtlError`` when the port is taken."""
     pub = start_igtl(cfg)
     if pub is None:
         return None
 
     def on_context(ctx: Any) -> None:
+        preop = getattr(getattr(ctx, "pipeline", None), "preop", None)
+        check_model_space(getattr(preop, "source", None), pub.coordinates)
         pub.set_model(getattr(ctx, "preop_vertices", None), getattr(ctx, "preop_faces", None))
         pub.resend_model()
 

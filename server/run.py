@@ -173,9 +173,14 @@ def _start_igtl(cfg: SafeARConfig, pipe: Pipeline) -> Any:
     """The OpenIGTLink server (server/igtl.py) when ``[igtl] enabled = true``, else None."""
     if not getattr(getattr(cfg, "igtl", None), "enabled", False):
         return None
+    import sys
+
     from server.igtl import start_igtl
 
-    return start_igtl(cfg, pipe.preop)
+    pub = start_igtl(cfg, pipe.preop)
+    if pub is not None:  # stderr: --json keeps stdout for the summary
+        print(f"OpenIGTLink (3D Slicer) on {pub.host}:{pub.port}, coordinates {pub.coordinates}", file=sys.stderr)
+    return pub
 
 
 def _replay_truth(source: str, rows: list[dict[str, Any]], risk_m: float) -> dict[str, Any] | None:
@@ -229,7 +234,7 @@ def run_headless(
                if video else [])
     rows: list[dict[str, Any]] = []
     total = frames if frames is not None else getattr(src, "num_frames", None)
-    igtl = _start_igtl(cfg, pipe)
+    igtl = None
     t0 = time.perf_counter()
     # Stages 1-4 of frame n + 1 run beside stages 5-7 of frame n (Pipeline.stream); the source reads ahead
     # in its own process; videos and rows are written here, between frames.
@@ -241,6 +246,7 @@ def run_headless(
             writer.write(img if img is not None else blank)
 
     try:
+        igtl = _start_igtl(cfg, pipe)  # a busy port raises IgtlError (exit 2); the finally closes the rest
         for result in tqdm(pipe.stream(limited), total=total, disable=not progress, desc="safear run", unit="frame"):
             if igtl is not None:
                 igtl.publish(result)  # non-blocking: a slow or absent Slicer never slows the run

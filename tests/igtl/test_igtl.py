@@ -1,5 +1,6 @@
 """The OpenIGTLink server against a pyigtl client: model once per connection, transforms, points and
-distances at frame rate, in millimetres."""
+distances at frame rate, in millimetres (``coordinates = "RAS"`` here: values as SafeAR has them; the LPS
+default and its conversion are tested in test_coordinates.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import pytest
 from pipeline.geometry.transforms import from_euler
 from pipeline.types import FrameResult, InstrumentDistance, RegistrationState, Status
 from server.igtl import (
+    POINT_NAMES,
     IgtlConfig,
     IgtlPublisher,
     axis_frame,
@@ -56,7 +58,7 @@ def client_factory(monkeypatch):
 
 
 def test_model_transforms_points_and_distances_at_frame_rate(client_factory):
-    with IgtlPublisher(0, V, F) as pub:
+    with IgtlPublisher(0, V, F, coordinates="RAS") as pub:
         client = client_factory(pub.port)
         assert wait_for_clients(pub)
         model = client.wait_for_message("PreopModel", timeout=3)
@@ -64,7 +66,8 @@ def test_model_transforms_points_and_distances_at_frame_rate(client_factory):
         assert np.allclose(model.points, V * 1000.0, atol=1e-4)  # mm
         assert np.array_equal(model.triangles, F)
 
-        per_frame = ("PreopToECM", "PSM1ToECM", "ClosestPoints", "PSM1Distance", "PSM2Distance", "SafeARStatus")
+        per_frame = ("PreopToECM", "PSM1ToECM", "ClosestPoints", "PSM1Distance", "PSM2Distance", "SafeARStatus",
+                     "PSM1DistanceMm", "PSM2DistanceMm")
         seen: dict[str, set[float]] = {name: set() for name in per_frame}
         k, t0 = 0, time.monotonic()
         next_at = t0
@@ -91,11 +94,16 @@ def test_model_transforms_points_and_distances_at_frame_rate(client_factory):
         assert np.allclose(tip.matrix[:3, 3], [10.0, 0.0, 100.0], atol=1e-4)
         assert np.allclose(tip.matrix[:3, 2], axis_frame(np.array([0.01, 0, 0.1]), np.array([0.05, -0.03, 0]))[:3, 2])
         points = client.wait_for_message("ClosestPoints", timeout=1)
-        assert points.names == ["PSM1_instrument", "PSM1_vessel"]
+        assert points.names == list(POINT_NAMES)  # always 4 slots; PSM2's are unknown here
         assert np.allclose(points.positions[1], [20.0, 1.0, 100.0], atol=1e-4)
+        assert np.all(np.isnan(points.positions[2])) and np.all(np.isnan(points.positions[3]))
         d1 = client.wait_for_message("PSM1Distance", timeout=1)
         assert float(d1.string) == pytest.approx((0.0123 + 0.0001 * k) * 1000, abs=0.01)
         assert client.wait_for_message("PSM2Distance", timeout=1).string == "nan"
+        n1 = client.wait_for_message("PSM1DistanceMm", timeout=1)  # the number Slicer can plot
+        assert n1.matrix[0, 3] == pytest.approx((0.0123 + 0.0001 * k) * 1000, abs=1e-3)
+        assert np.allclose(n1.matrix[:3, :3], np.eye(3)) and np.allclose(n1.matrix[1:3, 3], 0.0)
+        assert np.isnan(client.wait_for_message("PSM2DistanceMm", timeout=1).matrix[0, 3])
         assert client.wait_for_message("SafeARStatus", timeout=1).string == "OK"
 
 
@@ -125,5 +133,8 @@ def test_unknown_state_and_no_client_never_block():
 def test_config_defaults():
     cfg = IgtlConfig()
     assert cfg.enabled is False and cfg.port == 18944 and cfg.host == "127.0.0.1"
+    assert cfg.coordinates == "LPS" and cfg.overlay_image is False  # Slicer's model files; the image opt-in
     with pytest.raises(ValueError):
         IgtlConfig(port=70000)
+    with pytest.raises(ValueError):
+        IgtlConfig(coordinates="RAI")

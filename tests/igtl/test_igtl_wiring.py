@@ -1,5 +1,6 @@
 """``[igtl] enabled = true`` starts the OpenIGTLink server in ``safear run`` (every frame published) and in
-``safear serve`` (fed by the perception loop); a pyigtl client stands in for 3D Slicer."""
+``safear serve`` (fed by the perception loop); a pyigtl client stands in for 3D Slicer. ``--igtl [PORT]`` turns it
+on from the command line, and a port already in use stops ``run`` / ``serve`` at start (exit 2)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,10 @@ import pyigtl
 import pytest
 
 from pipeline.types import FrameResult, InstrumentDistance, RegistrationState, Status, StereoFrame
-from server.igtl import PolyDataMessage, attach_igtl, start_igtl, wait_for_clients
+from server.igtl import IgtlError, PolyDataMessage, attach_igtl, start_igtl, wait_for_clients
+
+LPS_TO_RAS = np.array([-1.0, -1.0, 1.0])
+"""The default ``[igtl] coordinates = "LPS"``: x and y negated on the wire (Slicer's RAS)."""
 
 
 def _free_port() -> int:
@@ -51,13 +55,15 @@ def polydata(monkeypatch):
     monkeypatch.setitem(pyigtl.messages.message_type_to_class_constructor, "POLYDATA", PolyDataMessage)
 
 
-def test_disabled_by_default_and_port_in_use_is_not_fatal(cfg):
+def test_disabled_by_default_and_port_in_use_is_an_error(cfg):
     assert cfg.igtl.enabled is False and start_igtl(cfg) is None
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen(1)
-        taken = cfg.updated({"igtl": {"enabled": True, "port": busy.getsockname()[1]}})
-        assert start_igtl(taken) is None  # logged; the run goes on without Slicer output
+        port = busy.getsockname()[1]
+        taken = cfg.updated({"igtl": {"enabled": True, "port": port}})
+        with pytest.raises(IgtlError, match=f"127.0.0.1:{port} is in use"):  # the user asked for Slicer output
+            start_igtl(taken)
 
 
 class _PacedSource:
@@ -102,7 +108,7 @@ def test_serve_loop_feeds_the_server(cfg, polydata):
         time.sleep(1.5)
         source = made[0]
         model = rec.last["PreopModel"]
-        assert np.allclose(model.points, source.preop_vertices * 1000.0, atol=1e-3)  # mm
+        assert np.allclose(model.points, source.preop_vertices * 1000.0 * LPS_TO_RAS, atol=1e-3)  # mm, RAS
         assert np.array_equal(model.triangles, source.preop_faces)
         # The loop runs at 30 fps; the observer publishes each result (latest-only when it falls behind).
         distances = rec.stamps.get("PSM1Distance", [])
@@ -137,7 +143,8 @@ def test_run_headless_publishes_every_frame(cfg, tmp_path, polydata):
     frames = pd.read_parquet(tmp_path / "run" / "frames.parquet")
     assert summary["frames"] == len(frames) == n
     model = rec.last["PreopModel"]
-    assert np.allclose(np.sort(model.points, axis=0), np.sort(src.preop_vertices * 1000.0, axis=0), atol=1e-3)
+    expected = np.sort(src.preop_vertices * 1000.0 * LPS_TO_RAS, axis=0)
+    assert np.allclose(np.sort(model.points, axis=0), expected, atol=1e-3)
     # Every frame's status and distances went out with the frame's own stamp (the first may precede the
     # client's connection).
     sent = {round(s * 1e-9, 4) for s in frames["stamp_ns"]}
@@ -149,3 +156,70 @@ def test_run_headless_publishes_every_frame(cfg, tmp_path, polydata):
     assert rec.last["SafeARStatus"].string == last["status"]
     # The replay of an exported bag is also scored against its truth.parquet.
     assert summary["replay_truth"]["truth"].endswith("truth.parquet")
+
+
+@pytest.mark.parametrize("command", [["run", "--out", "x"], ["serve"]])
+def test_igtl_flag_on_run_and_serve(command):
+    from server.cli import _load_cfg, build_parser
+
+    parser = build_parser()
+    off = parser.parse_args(command)
+    assert off.igtl is None and _load_cfg(off).igtl.enabled is False
+    flag = parser.parse_args(command + ["--igtl"])
+    cfg = _load_cfg(flag)
+    assert cfg.igtl.enabled is True and cfg.igtl.port == 18944  # the flag alone keeps [igtl] port
+    cfg = _load_cfg(parser.parse_args(command + ["--igtl", "19001"]))
+    assert cfg.igtl.enabled is True and cfg.igtl.port == 19001
+    sub = next(a for a in parser._subparsers._group_actions[0].choices.values() if a.prog.endswith(command[0]))
+    (action,) = [a for a in sub._actions if "--igtl" in a.option_strings]
+    assert "default" in action.help and "18944" in action.help
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    from pipeline.sim.export_rosbag import export_source_rosbag
+    from sources.fakes import FakeTruthSource  # tests/sources (rootdir-based import)
+
+    src = FakeTruthSource(frames=6)
+    return src, export_source_rosbag(src, tmp_path_factory.mktemp("igtl_bag") / "bag", image_format="png")
+
+
+def test_cli_run_igtl_port_streams_and_busy_port_exits_2(small_bag, tmp_path, capsys, polydata):
+    from server.cli import main
+
+    src, bag = small_bag
+    args = ["run", "--source", f"rosbag:{bag}", "--preop", str(bag / "preop.stl"), "--quiet", "--no-video"]
+    port = _free_port()
+    rec = _Recorder(port)
+    try:
+        assert main(args + ["--out", str(tmp_path / "on"), "--igtl", str(port)]) == 0
+        time.sleep(0.3)
+    finally:
+        rec.stop()
+    assert "PreopModel" in rec.last and len(set(rec.stamps.get("PSM1DistanceMm", []))) >= 5
+    assert f"OpenIGTLink (3D Slicer) on 127.0.0.1:{port}, coordinates LPS" in capsys.readouterr().err
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        taken = busy.getsockname()[1]
+        assert main(args + ["--out", str(tmp_path / "busy"), "--igtl", str(taken)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("safear: OpenIGTLink port 127.0.0.1:") and "in use" in err[0]
+    assert not (tmp_path / "busy" / "frames.parquet").exists()  # no run without the output it was asked for
+
+
+def test_cli_serve_busy_port_exits_2_before_serving(tmp_path, monkeypatch, capsys):
+    import viser
+
+    from server import build_web
+    from server.cli import main
+
+    monkeypatch.chdir(tmp_path)  # the console's study store is created here
+    monkeypatch.setattr(build_web, "ensure_built", lambda *a, **k: None)  # pages are not what this is about
+    monkeypatch.setattr(viser, "ViserServer", lambda *a, **k: pytest.fail("started viser before the port check"))
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        assert main(["serve", "--igtl", str(busy.getsockname()[1])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("safear: OpenIGTLink port") and "in use" in err[-1]
