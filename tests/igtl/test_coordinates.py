@@ -18,7 +18,6 @@ from server.igtl import (
     POINT_NAMES,
     IgtlConfig,
     IgtlPublisher,
-    PolyDataMessage,
     check_model_space,
     frame_messages,
     model_space,
@@ -50,21 +49,6 @@ def _write_slicer_stl(path, space: str) -> None:
 def _triangles(points: np.ndarray, faces: np.ndarray) -> set[frozenset[tuple[float, ...]]]:
     """Each triangle as the set of its rounded vertex coordinates (independent of vertex order/merging)."""
     return {frozenset(tuple(np.round(points[i], 3)) for i in f) for f in np.asarray(faces)}
-
-
-@pytest.fixture
-def client_factory(monkeypatch):
-    monkeypatch.setitem(pyigtl.messages.message_type_to_class_constructor, "POLYDATA", PolyDataMessage)
-    clients = []
-
-    def make(port: int) -> pyigtl.OpenIGTLinkClient:
-        c = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
-        clients.append(c)
-        return c
-
-    yield make
-    for c in clients:
-        c.stop()
 
 
 @pytest.mark.parametrize("space", ["LPS", "RAS"])

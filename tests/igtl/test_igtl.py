@@ -7,7 +7,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pyigtl
 import pytest
 
 from pipeline.geometry.transforms import from_euler
@@ -19,7 +18,6 @@ from server.igtl import (
     axis_frame,
     format_distance_mm,
     frame_messages,
-    register_polydata_decoder,
     wait_for_clients,
 )
 
@@ -39,22 +37,6 @@ def _result(k: int, *, known: bool = True) -> FrameResult:
         status=Status.OK if known else Status.STALE | Status.TRACKING_LOST, psm1=d1, psm2=InstrumentDistance(),
         registration=RegistrationState(T_ecm_preop=T_REG if known else None), stage_ms={},
     )
-
-
-@pytest.fixture
-def client_factory(monkeypatch):
-    monkeypatch.setitem(pyigtl.messages.message_type_to_class_constructor, "POLYDATA",
-                        __import__("server.igtl", fromlist=["PolyDataMessage"]).PolyDataMessage)
-    clients = []
-
-    def make(port: int) -> pyigtl.OpenIGTLinkClient:
-        c = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
-        clients.append(c)
-        return c
-
-    yield make
-    for c in clients:
-        c.stop()
 
 
 def test_model_transforms_points_and_distances_at_frame_rate(client_factory):

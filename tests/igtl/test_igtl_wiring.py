@@ -14,7 +14,7 @@ import pyigtl
 import pytest
 
 from pipeline.types import FrameResult, InstrumentDistance, RegistrationState, Status, StereoFrame
-from server.igtl import IgtlError, PolyDataMessage, attach_igtl, start_igtl, wait_for_clients
+from server.igtl import IgtlError, attach_igtl, start_igtl, wait_for_clients
 
 LPS_TO_RAS = np.array([-1.0, -1.0, 1.0])
 """The default ``[igtl] coordinates = "LPS"``: x and y negated on the wire (Slicer's RAS)."""
@@ -48,11 +48,6 @@ class _Recorder:
         self._stop.set()
         self._thread.join(2)
         self.client.stop()
-
-
-@pytest.fixture
-def polydata(monkeypatch):
-    monkeypatch.setitem(pyigtl.messages.message_type_to_class_constructor, "POLYDATA", PolyDataMessage)
 
 
 def test_disabled_by_default_and_port_in_use_is_an_error(cfg):
