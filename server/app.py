@@ -611,7 +611,7 @@ def serve(
         print(f"SafeAR console   http://{shown}:{port}/   (surgeon view: http://{shown}:{port}/surgeon)")
         print(f"  source {source!r}; pages {build.assets_url}; 3D scene on 127.0.0.1:{viser_server.get_port()} via /viser/")
         if igtl is not None:
-            print(f"  OpenIGTLink (3D Slicer) on {igtl.host}:{igtl.port}")
+            print(f"  OpenIGTLink (3D Slicer) on {igtl.host}:{igtl.port}, coordinates {igtl.coordinates}")
         if policy.required:
             how = "generated for this run" if policy.generated else "from [server] token"
             print(f"  state-changing actions need a bearer token ({how}): {policy.token}")

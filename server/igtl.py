@@ -324,10 +324,10 @@ class _Client:
                         self.cond.wait(0.25)
                         if self._peer_closed():
                             return
-                    if self.closed:
-                        return
                     model, self.model = self.model, None
                     batch, self.batch = self.batch, None
+                    if model is None and batch is None:  # closed with nothing left to flush
+                        return
                 if self._peer_closed():
                     return
                 if model is not None:

@@ -191,7 +191,9 @@ def test_cli_run_igtl_port_streams_and_busy_port_exits_2(small_bag, tmp_path, ca
         time.sleep(0.3)
     finally:
         rec.stop()
-    assert "PreopModel" in rec.last and len(set(rec.stamps.get("PSM1DistanceMm", []))) >= 5
+    assert "PreopModel" in rec.last
+    last_stamp = round(int(pd.read_parquet(tmp_path / "on" / "frames.parquet")["stamp_ns"].iloc[-1]) * 1e-9, 4)
+    assert rec.stamps["PSM1DistanceMm"][-1] == last_stamp  # up to the last frame (flushed at close)
     assert f"OpenIGTLink (3D Slicer) on 127.0.0.1:{port}, coordinates LPS" in capsys.readouterr().err
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
