@@ -33,7 +33,7 @@ def _add_source_overrides(p: argparse.ArgumentParser) -> None:
 
 
 def _add_igtl(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--igtl", nargs="?", type=int, const=-1, default=None, metavar="PORT",
+    p.add_argument("--igtl", nargs="?", type=int, const=True, default=None, metavar="PORT",
                    help="stream to 3D Slicer over OpenIGTLink (docs/slicer.md) on PORT (default: [igtl] port, "
                         "18944; 0 = any free port); without the flag: [igtl] enabled (default false)")
 
@@ -46,11 +46,11 @@ def _load_cfg(args: argparse.Namespace, overrides: dict[str, Any] | None = None)
         overrides.setdefault("camera", {})["calibration"] = str(args.calibration)
     if getattr(args, "preop", None):
         overrides.setdefault("registration", {})["preop_mesh"] = str(args.preop)
-    if getattr(args, "igtl", None) is not None:  # --igtl [PORT]; the flag alone (-1) keeps [igtl] port
+    if getattr(args, "igtl", None) is not None:  # --igtl [PORT]; the flag alone (True) keeps [igtl] port
         igtl = overrides.setdefault("igtl", {})
         igtl["enabled"] = True
-        if args.igtl >= 0:
-            igtl["port"] = args.igtl
+        if args.igtl is not True:
+            igtl["port"] = args.igtl  # validated with the config (0..65535)
     return load_config(args.config, overrides)
 
 
