@@ -21,15 +21,34 @@ from pathlib import Path
 from typing import Any
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` that shows every option's default: argparse's "(default: X)" is appended unless the help
+    already states it (a default taken from config.toml, whose parser default is None, is spelled out in the
+    help) or the option is a flag (off unless given) or required."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("default" in text or action.required or action.nargs == 0 or action.default is None
+                or action.default is argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file overriding any subset of config.toml's keys (default: config.toml alone)")
 
 
 def _add_source_overrides(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--calibration", type=Path, default=None, help="calibration file (docs/calibration.md)")
-    p.add_argument("--preop", type=Path, default=None, help="pre-operative vessel model (STL/OBJ/PLY/GLB)")
-    p.add_argument("--hand-eye", type=Path, default=None, help="JSON 4x4 T_lcam_ecm, metres (overrides calibration)")
-    p.add_argument("--hand-hand", type=Path, default=None, help="JSON 4x4 T_psm2_psm1, metres (overrides calibration)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="calibration file, docs/calibration.md (default: [camera] calibration, else the source's own)")
+    p.add_argument("--preop", type=Path, default=None,
+                   help="pre-operative vessel model, STL/OBJ/PLY/GLB (default: [registration] preop_mesh, else the "
+                        "source's own)")
+    p.add_argument("--hand-eye", type=Path, default=None,
+                   help="JSON 4x4 T_lcam_ecm, metres; overrides the calibration's (default: the calibration's)")
+    p.add_argument("--hand-hand", type=Path, default=None,
+                   help="JSON 4x4 T_psm2_psm1, metres; overrides the calibration's (default: the calibration's)")
 
 
 def _load_cfg(args: argparse.Namespace, overrides: dict[str, Any] | None = None):
@@ -94,11 +113,11 @@ def cmd_sim_export(args: argparse.Namespace) -> int:
     if args.format == "rosbag":
         from pipeline.sim.export_rosbag import export_rosbag
 
-        out = export_rosbag(cfg, args.out, args.frames, scale=args.scale)
+        out = export_rosbag(cfg, args.out, args.frames, scale=args.scale, progress=not args.quiet)
     else:
         from pipeline.sim.export import export_dataset
 
-        out = export_dataset(cfg, args.out, args.frames, scale=args.scale)
+        out = export_dataset(cfg, args.out, args.frames, scale=args.scale, progress=not args.quiet)
     print(f"wrote {out}")
     return 0
 
@@ -107,21 +126,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="safear", description="SafeAR: markerless AR safety console for the dVRK")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("serve", help="start the live console (perception loop + web server)")
+    p = sub.add_parser("serve", help="start the live console (perception loop + web server)",
+                       formatter_class=HelpFormatter)
     _add_config(p)
     p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
-    p.add_argument("--host", default=None, help="bind address (default from config: 127.0.0.1)")
-    p.add_argument("--port", type=int, default=None, help="port (default from config: 8000)")
+    p.add_argument("--host", default=None, help="bind address (default: [server] host, 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default: [server] port, 8000)")
     _add_source_overrides(p)
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("run", help="run the pipeline headless and write videos, frames.parquet and summary.json")
+    p = sub.add_parser("run", help="run the pipeline headless and write videos, frames.parquet and summary.json",
+                       formatter_class=HelpFormatter)
     _add_config(p)
     _add_source_overrides(p)
     p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
-    p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--scale", type=float, default=None, help="simulator render scale of the native size")
+    p.add_argument("--frames", type=int, default=300, help="frames to process")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="simulator render scale of the native size (default: 1.0 offline, [sim] live_scale with "
+                        "--realtime)")
     p.add_argument("--realtime", action="store_true", help="replay at recorded speed")
     p.add_argument("--no-video", action="store_true",
                    help="evaluation replay: no AR rendering, no overlay videos (frames.parquet and summary only)")
@@ -129,20 +152,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("bench", help="throughput at 640x360: SafeAR default vs paper-faithful configuration")
+    p = sub.add_parser("bench", help="throughput at 640x360: SafeAR default vs paper-faithful configuration",
+                       formatter_class=HelpFormatter)
     _add_config(p)
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--scale", type=float, default=None, help="simulator render scale of the native size")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--frames", type=int, default=60, help="simulated frames timed per pipeline (after 5 warm-up)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="simulator render scale of the native size (default: 1.0, native 1920x1080)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
     p.set_defaults(func=cmd_bench)
 
     sim = sub.add_parser("sim", help="simulator data sets").add_subparsers(dest="sim_command", required=True)
-    p = sim.add_parser("export", help="write a simulated data set with ground truth (docs/dataset.md)")
+    p = sim.add_parser("export", help="write a simulated data set with ground truth (docs/dataset.md)",
+                       formatter_class=HelpFormatter)
     _add_config(p)
-    p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--format", choices=["dataset", "rosbag"], default="dataset")
-    p.add_argument("--scale", type=float, default=1.0)
+    p.add_argument("--frames", type=int, default=300, help="frames to render (clipped to the task's length)")
+    p.add_argument("--out", type=Path, required=True, help="new or empty output folder")
+    p.add_argument("--format", choices=["dataset", "rosbag"], default="dataset",
+                   help="dataset: PNG folder + parquet tables (docs/dataset.md); rosbag: a ROS 2 bag in dVRK "
+                        "conventions (docs/ros.md)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="render scale of the native 1920x1080 (default: [sim] export_scale, 1.0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim_export)
 
     _mount_optional(sub, sim)
@@ -175,6 +205,34 @@ def _mount_optional(sub: argparse._SubParsersAction, sim: argparse._SubParsersAc
         pass
     else:
         add_stereo_parsers(sub)
+
+
+def command_line(command: str, **values: Any) -> str:
+    """A ``safear COMMAND ...`` line, shell-quoted, for option values keyed by their ``dest`` (``hand_eye=P``).
+
+    The option strings come from ``COMMAND``'s own parser and the line is parsed back by it: a command
+    written into a file (the bag export's manifest) runs as long as the parser accepts it, and an option the
+    parser no longer has raises ``ValueError`` here. ``True`` gives a flag; ``None`` / ``False`` leave the
+    option out."""
+    import shlex
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    if command not in sub.choices:
+        raise ValueError(f"safear has no command {command!r}")
+    options = {a.dest: a.option_strings[0] for a in sub.choices[command]._actions if a.option_strings}
+    argv = [command]
+    for dest, value in values.items():
+        if dest not in options:
+            raise ValueError(f"safear {command} has no option for {dest!r}")
+        if value is None or value is False:
+            continue
+        argv += [options[dest]] if value is True else [options[dest], str(value)]
+    try:
+        parser.parse_args(argv)
+    except SystemExit as exc:  # argparse reports on stderr and exits
+        raise ValueError(f"safear {command} rejects {shlex.join(argv)}") from exc
+    return shlex.join(["safear", *argv])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,7 +14,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
@@ -24,11 +23,9 @@ from pipeline.evaluation.accuracy import DistanceErrorMetric, registration_error
 from pipeline.evaluation.metrics import depth_metrics, segmentation_metrics
 from pipeline.runner import STAGES, Pipeline, build_pipeline
 from pipeline.sources import open_source_process
+from pipeline.tables import matrix_values, vector_values
 from pipeline.types import FrameResult
-
-
-def _vec(v: np.ndarray | None) -> list[float]:
-    return [float("nan")] * 3 if v is None else [float(x) for x in np.asarray(v, float).reshape(3)]
+from server.video_writer import VideoWriter
 
 
 def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | None) -> dict[str, Any]:
@@ -42,10 +39,7 @@ def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | No
         "registration_mode": result.registration.mode,
         "fitness": result.registration.fitness,
         "inlier_rmse_m": result.registration.inlier_rmse_m,
-        "T_ecm_preop": (
-            [float(x) for x in result.registration.T_ecm_preop.ravel()]
-            if result.registration.T_ecm_preop is not None else None
-        ),
+        **matrix_values("T_ecm_preop", result.registration.T_ecm_preop),
         "vessel_points": 0 if result.vessel_cloud_ecm is None else int(len(result.vessel_cloud_ecm)),
         "messages": "; ".join(result.messages),
     }
@@ -56,10 +50,9 @@ def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | No
         row[f"{name}_cloud_distance_m"] = d.cloud_distance_m
         for label, v in (("tip", d.tip_ecm), ("closest_instrument", d.point_on_instrument_ecm),
                          ("closest_vessel", d.point_on_vessel_ecm)):
-            x, y, z = _vec(v)
-            row[f"{name}_{label}_x"], row[f"{name}_{label}_y"], row[f"{name}_{label}_z"] = x, y, z
+            row.update(vector_values(f"{name}_{label}_ecm", v))
     for stage in (*STAGES, "total"):
-        row[f"ms_{stage}"] = result.stage_ms.get(stage, 0.0)
+        row[f"time_{stage}_s"] = result.stage_ms.get(stage, 0.0) * 1e-3
 
     truth = result.truth
     if truth is not None:
@@ -77,23 +70,26 @@ def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | No
         if result.depth_m is not None and result.vessel_mask is not None and truth.depth_m is not None:
             est = np.where(result.vessel_mask, result.depth_m, np.nan)
             dm = depth_metrics(est, truth.depth_m)
-            row["vessel_depth_mae_mm"] = dm["mae_mm"]
-            row["vessel_depth_rmse_mm"] = dm["rmse_mm"]
+            row["vessel_depth_mae_m"] = dm["mae_mm"] * 1e-3
+            row["vessel_depth_rmse_m"] = dm["rmse_mm"] * 1e-3
         else:
-            row["vessel_depth_mae_mm"] = row["vessel_depth_rmse_mm"] = float("nan")
+            row["vessel_depth_mae_m"] = row["vessel_depth_rmse_m"] = float("nan")
     return row
 
 
 def summarize(rows: list[dict[str, Any]], wall_s: float, risk_m: float = 0.03) -> dict[str, Any]:
-    """summary.json: frames, fps, median stage ms, accuracy in the risk zone, registration/reconstruction/segmentation."""
+    """summary.json: frames, per-frame and throughput fps, median stage ms, accuracy in the risk zone,
+    registration/reconstruction/segmentation."""
     df = pd.DataFrame(rows)
     n = len(df)
-    stage_ms = {s: float(df[f"ms_{s}"].median()) for s in (*STAGES, "total")} if n else {}
-    mean_total = float(df["ms_total"].mean()) if n else float("nan")
+    stage_ms = {s: float(df[f"time_{s}_s"].median()) * 1e3 for s in (*STAGES, "total")} if n else {}
+    median_total_ms = stage_ms.get("total", float("nan"))
     out: dict[str, Any] = {
         "frames": n,
-        "fps": 1e3 / mean_total if n and mean_total > 0 else float("nan"),
-        "wall_fps": n / wall_s if wall_s > 0 else float("nan"),
+        # A latency view (1 / the median frame's processing time) and the throughput (frames / wall time of
+        # the whole run, source included); with the frame overlap of Pipeline.stream the second is higher.
+        "per_frame_fps": 1e3 / median_total_ms if n and median_total_ms > 0 else float("nan"),
+        "throughput_fps": n / wall_s if wall_s > 0 else float("nan"),
         "stage_ms": stage_ms,
         "status_counts": df["status"].value_counts().to_dict() if n else {},
     }
@@ -112,8 +108,8 @@ def summarize(rows: list[dict[str, Any]], wall_s: float, risk_m: float = 0.03) -
         reg = df["registration_error_m"].to_numpy(float)
         out["registration_error_mm"] = float(np.nanmean(reg) * 1e3) if np.isfinite(reg).any() else float("nan")
         out["registration_error_p95_mm"] = float(np.nanpercentile(reg, 95) * 1e3) if np.isfinite(reg).any() else float("nan")
-        mae = df["vessel_depth_mae_mm"].to_numpy(float)
-        rmse = df["vessel_depth_rmse_mm"].to_numpy(float)
+        mae = df["vessel_depth_mae_m"].to_numpy(float) * 1e3
+        rmse = df["vessel_depth_rmse_m"].to_numpy(float) * 1e3
         out["reconstruction"] = {
             "mae_mm": float(np.nanmean(mae)) if np.isfinite(mae).any() else float("nan"),
             "mae_std_mm": float(np.nanstd(mae)) if np.isfinite(mae).any() else float("nan"),
@@ -146,8 +142,9 @@ def json_safe(value: Any) -> Any:
 
 
 def format_summary(summary: dict[str, Any]) -> str:
-    lines = [f"frames {summary['frames']}   wall {summary['wall_fps']:.1f} FPS (throughput)   "
-             f"per-frame processing {1e3 / summary['fps'] if summary['fps'] else float('nan'):.1f} ms"]
+    lines = [f"frames {summary['frames']}   throughput {summary['throughput_fps']:.1f} FPS (wall time)   "
+             f"per frame {summary['stage_ms'].get('total', float('nan')):.1f} ms median "
+             f"({summary['per_frame_fps']:.1f} FPS)"]
     lines.append("stage ms (median): " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()))
     if "distance_error_mm" in summary:
         d = summary["distance_error_mm"]
@@ -224,9 +221,7 @@ def run_headless(
     preop_points = pipe.preop.vertices if pipe.preop is not None else None
     w, h = pipe.rectified.size
     fps = float(getattr(src, "fps", 30.0) or 30.0)
-    fourcc = cv2.VideoWriter_fourcc(*"mp4v")
-    writers = ([cv2.VideoWriter(str(out / f"overlay_{eye}.mp4"), fourcc, fps, (w, h)) for eye in ("left", "right")]
-               if video else [])
+    writers = [VideoWriter(out / f"overlay_{eye}.mp4", fps=fps, size=(w, h)) for eye in ("left", "right")] if video else []
     rows: list[dict[str, Any]] = []
     total = frames if frames is not None else getattr(src, "num_frames", None)
     igtl = _start_igtl(cfg, pipe)
@@ -259,6 +254,9 @@ def run_headless(
     summary["source"] = source
     summary["calibration"] = pipe.calibration.source
     summary["video"] = video
+    summary["video_codec"] = writers[0].codec if writers else None
+    for warning in (wr.warning for wr in writers if wr.warning):
+        summary.setdefault("warnings", []).append(warning)
     replay = _replay_truth(source, rows, cfg.overlay.risk_m)
     if replay is not None:
         summary["replay_truth"] = replay

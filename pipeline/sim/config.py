@@ -13,6 +13,9 @@ class SimConfig(BaseModel):
     live_scale: float = 0.3333333333
     """Render scale of the native size for live sources (``safear serve``): 1/3 renders 640x360 natively,
     which the 2-core CPU sustains at the console's frame rate; offline runs use 1.0 unless told."""
+    export_scale: float = 1.0
+    """Render scale of the native size for ``safear sim export`` (dataset and ROS bag alike): 1.0 writes the
+    native 1920x1080, what the dVRK's HD endoscope delivers and what an offline ``--source sim`` run renders."""
     fps: float = 30.0
     seed: int = 0
     focal_px: float = 1200.0

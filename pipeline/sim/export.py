@@ -13,9 +13,12 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from pipeline.config import SafeARConfig
 from pipeline.sim.scene import INSTRUMENT_RADIUS_M
+from pipeline.tables import matrix_columns, matrix_values, stamp_ns_of, vector_columns, vector_values
 from pipeline.types import FrameTruth, PsmKinematics, StereoFrame
 
 FORMAT = "safear.simdataset/1"
@@ -45,35 +48,63 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
         fh.write(rec.tobytes())
 
 
+def kinematics_schema() -> pa.Schema:
+    """Columns and types of ``kinematics.parquet`` (docs/dataset.md; naming rule in ``pipeline/tables.py``)."""
+    fields = [("seq", pa.int64()), ("stamp_ns", pa.int64()), ("stamp_s", pa.float64())]
+    for arm in ARMS:
+        fields += [(f"{arm}_stamp_ns", pa.int64()), (f"{arm}_stamp_s", pa.float64())]
+        fields += [(c, pa.float64()) for c in matrix_columns(f"{arm}_T_ecm_tip")]
+        fields += [(c, pa.float64()) for c in vector_columns(f"{arm}_rcm_ecm")]
+    return pa.schema(fields)
+
+
 def kinematics_row(seq: int, stamp_s: float, psm1: PsmKinematics | None, psm2: PsmKinematics | None) -> dict[str, Any]:
-    """One ``kinematics.parquet`` row (NaN columns for a missing arm)."""
-    row: dict[str, Any] = {"seq": int(seq), "stamp_s": float(stamp_s), "stamp_ns": int(round(stamp_s * 1e9))}
+    """One ``kinematics.parquet`` row (NaN / null columns for a missing arm)."""
+    row: dict[str, Any] = {"seq": int(seq), "stamp_ns": stamp_ns_of(stamp_s), "stamp_s": float(stamp_s)}
     for arm, k in zip(ARMS, (psm1, psm2)):
-        T = np.full((4, 4), np.nan) if k is None else np.asarray(k.T_ecm_tip, np.float64)
-        rcm = np.full(3, np.nan) if k is None else np.asarray(k.rcm_ecm, np.float64)
+        row[f"{arm}_stamp_ns"] = None if k is None else stamp_ns_of(k.stamp_s)
         row[f"{arm}_stamp_s"] = float("nan") if k is None else float(k.stamp_s)
-        for i in range(4):
-            for j in range(4):
-                row[f"{arm}_T_ecm_tip_{i}{j}"] = float(T[i, j])
-        for axis, value in zip("xyz", rcm):
-            row[f"{arm}_rcm_ecm_{axis}"] = float(value)
+        row.update(matrix_values(f"{arm}_T_ecm_tip", None if k is None else k.T_ecm_tip))
+        row.update(vector_values(f"{arm}_rcm_ecm", None if k is None else k.rcm_ecm))
     return row
 
 
-def truth_row(seq: int, stamp_s: float, truth: FrameTruth, phases: tuple[str, str] | None = None) -> dict[str, Any]:
-    """One ``truth.parquet`` row: true distances and instrument axes (and the task phases)."""
-    row: dict[str, Any] = {"seq": int(seq), "stamp_s": float(stamp_s), "stamp_ns": int(round(stamp_s * 1e9)),
-                           "psm1_distance_m": float(truth.psm1_distance_m),
-                           "psm2_distance_m": float(truth.psm2_distance_m)}
-    for name in ("psm1_tip_ecm", "psm1_rcm_ecm", "psm2_tip_ecm", "psm2_rcm_ecm"):
-        for axis, value in zip("xyz", np.asarray(getattr(truth, name), np.float64)):
-            row[f"{name}_{axis}"] = float(value)
-    if phases is not None:
-        row["psm1_phase"], row["psm2_phase"] = phases
+TRUTH_VECTORS = ("psm1_tip_ecm", "psm1_rcm_ecm", "psm2_tip_ecm", "psm2_rcm_ecm")
+
+
+def truth_schema() -> pa.Schema:
+    """Columns and types of ``truth.parquet``, the same for the dataset and the ROS bag export (both write
+    through ``truth_row`` / ``write_truth_table``; a test compares the two files' schemas)."""
+    fields = [("seq", pa.int64()), ("stamp_ns", pa.int64()), ("stamp_s", pa.float64()),
+              ("psm1_distance_m", pa.float64()), ("psm2_distance_m", pa.float64())]
+    for name in TRUTH_VECTORS:
+        fields += [(c, pa.float64()) for c in vector_columns(name)]
+    fields += [(c, pa.float64()) for c in matrix_columns("T_ecm_preop")]
+    fields += [("psm1_phase", pa.string()), ("psm2_phase", pa.string())]
+    return pa.schema(fields)
+
+
+def truth_row(seq: int, stamp_ns: int, stamp_s: float, truth: FrameTruth | None,
+              phases: tuple[str, str] | None = None) -> dict[str, Any]:
+    """One ``truth.parquet`` row: true distances, instrument axes (m, ecm), ``T_ecm_preop`` and the task phases.
+
+    ``truth`` None (a frame without truth) gives NaN values; ``phases`` None gives null phases."""
+    row: dict[str, Any] = {"seq": int(seq), "stamp_ns": int(stamp_ns), "stamp_s": float(stamp_s)}
+    row["psm1_distance_m"] = float("nan") if truth is None else float(truth.psm1_distance_m)
+    row["psm2_distance_m"] = float("nan") if truth is None else float(truth.psm2_distance_m)
+    for name in TRUTH_VECTORS:
+        row.update(vector_values(name, None if truth is None else getattr(truth, name)))
+    row.update(matrix_values("T_ecm_preop", None if truth is None else truth.T_ecm_preop))
+    row["psm1_phase"], row["psm2_phase"] = (None, None) if phases is None else (str(phases[0]), str(phases[1]))
     return row
 
 
-def export_dataset(cfg: SafeARConfig, out_dir: str | Path, frames: int, *, scale: float = 1.0,
+def write_table(path: str | Path, rows: list[dict[str, Any]], schema: pa.Schema) -> None:
+    """``rows`` as a parquet file with exactly ``schema``'s columns and types (an empty table keeps them)."""
+    pq.write_table(pa.Table.from_pylist(rows, schema=schema), path)
+
+
+def export_dataset(cfg: SafeARConfig, out_dir: str | Path, frames: int, *, scale: float | None = None,
                    progress: bool = True) -> Path:
     """Render the first ``frames`` frames of the simulated task into ``out_dir`` (docs/dataset.md).
 
@@ -81,14 +112,14 @@ def export_dataset(cfg: SafeARConfig, out_dir: str | Path, frames: int, *, scale
         cfg: the configuration (``[sim]``, ``[camera]`` working size), stored in the dataset.
         out_dir: a new or empty folder.
         frames: number of frames (clipped to the task's length).
-        scale: native render size factor (see ``SimSource``).
+        scale: native render size factor (see ``SimSource``); None: ``[sim] export_scale`` (the one default
+            of ``safear sim export --scale``, both formats).
         progress: show a tqdm progress bar.
     Returns:
         ``out_dir`` as a Path.
     Raises:
         FileExistsError: ``out_dir`` exists and is not empty.
     """
-    import pandas as pd
     from tqdm import tqdm
 
     from pipeline.sources.sim import SimSource
@@ -96,6 +127,7 @@ def export_dataset(cfg: SafeARConfig, out_dir: str | Path, frames: int, *, scale
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} exists and is not empty; choose a new --out folder")
+    scale = cfg.sim.export_scale if scale is None else float(scale)
     source = SimSource(cfg, scale=scale, frames=frames)
     for sub in ("left", "right", "truth", "preop"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -132,12 +164,13 @@ def export_dataset(cfg: SafeARConfig, out_dir: str | Path, frames: int, *, scale
             write_frame(out, frame)
             kin_rows.append(kinematics_row(frame.seq, frame.stamp_s, frame.psm1, frame.psm2))
             st = source.state(frame.seq)
-            truth_rows.append(truth_row(frame.seq, frame.stamp_s, frame.truth, (st.psm1.phase, st.psm2.phase)))
+            truth_rows.append(truth_row(frame.seq, stamp_ns_of(frame.stamp_s), frame.stamp_s, frame.truth,
+                                        (st.psm1.phase, st.psm2.phase)))
             bar.update(1)
     finally:
         bar.close()
-        pd.DataFrame(kin_rows).to_parquet(out / "kinematics.parquet", index=False)
-        pd.DataFrame(truth_rows).to_parquet(out / "truth.parquet", index=False)
+        write_table(out / "kinematics.parquet", kin_rows, kinematics_schema())
+        write_table(out / "truth.parquet", truth_rows, truth_schema())
     return out
 
 

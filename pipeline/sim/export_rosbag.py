@@ -27,13 +27,14 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import Any, Callable, Iterable, Literal
 
 import cv2
 import numpy as np
 
 from pipeline.geometry.calibration import StereoCalibration
 from pipeline.geometry.transforms import make_T
+from pipeline.sim.export import truth_row, truth_schema, write_table
 from pipeline.sources.ros_common import RosTopics, compressed_topic, matrix_to_quat, quat_to_matrix, slerp
 
 FORMAT = "safear.rosbag_export/1"
@@ -210,23 +211,6 @@ def _write_matrix(path: Path, T: np.ndarray) -> None:
     path.write_text(json.dumps(np.asarray(T, np.float64).tolist(), indent=2) + "\n")
 
 
-def _truth_row(seq: int, stamp_ns: int, truth: Any) -> dict[str, Any]:
-    row: dict[str, Any] = {"seq": seq, "stamp_ns": stamp_ns}
-    if truth is None:
-        return row
-    row["psm1_distance_m"] = float(truth.psm1_distance_m)
-    row["psm2_distance_m"] = float(truth.psm2_distance_m)
-    for name in ("psm1_tip_ecm", "psm1_rcm_ecm", "psm2_tip_ecm", "psm2_rcm_ecm"):
-        v = np.asarray(getattr(truth, name), np.float64).ravel()
-        for axis, value in zip("xyz", v):
-            row[f"{name}_{axis}"] = float(value)
-    T = np.asarray(truth.T_ecm_preop, np.float64)
-    for i in range(4):
-        for j in range(4):
-            row[f"T_ecm_preop_{i}{j}"] = float(T[i, j])
-    return row
-
-
 def export_source_rosbag(
     source: Any,
     out_dir: str | Path,
@@ -241,12 +225,17 @@ def export_source_rosbag(
     right_offset_s: float = 0.0005,
     image_latency_s: float = 0.004,
     kin_latency_s: float = 0.0005,
+    phases: Callable[[int], tuple[str, str]] | None = None,
+    replay_out: str | Path | None = None,
     progress: bool = False,
 ) -> Path:
     """Write any source that carries truth (``SimSource`` or a test double) as a ROS 2 bag; see module doc.
 
     ``source`` needs ``calibration``, ``preop_vertices``/``preop_faces`` (m, preop frame; may be None), ``fps``
-    and yields ``StereoFrame``s whose ``truth`` is set (rows without truth are written with stamps only).
+    and yields ``StereoFrame``s whose ``truth`` is set (rows without truth are written with stamps and NaN).
+    ``phases(seq)`` gives the task phases (psm1, psm2) for ``truth.parquet`` (null without it).
+    ``replay_out``: the ``--out`` folder of the manifest's replay command (default: ``<out_dir>_replay``).
+    ``progress``: a tqdm bar over the frames.
 
     Returns:
         ``out_dir`` (the bag folder).
@@ -337,15 +326,15 @@ def export_source_rosbag(
                 kin_samples(prev, frame, batch)
                 flush(batch)
             frame_messages(frame, batch)
-            rows.append(_truth_row(frame.seq, ns(float(frame.stamp_s)), frame.truth))
+            stamp = ns(float(frame.stamp_s))
+            rows.append(truth_row(frame.seq, stamp, stamp * 1e-9, frame.truth,
+                                  None if phases is None else phases(frame.seq)))
             prev = frame
         if prev is not None:
             kin_samples(prev, None, batch)
         flush(batch)
 
-    import pandas as pd
-
-    pd.DataFrame(rows).to_parquet(out / "truth.parquet", index=False)
+    write_table(out / "truth.parquet", rows, truth_schema())
     _write_matrix(out / "hand_eye.json", calib.T_lcam_ecm)
     _write_matrix(out / "hand_hand.json", calib.T_psm2_psm1)
     calib.save(out / "calibration.json")
@@ -374,23 +363,47 @@ def export_source_rosbag(
         "hand_hand": "hand_hand.json",
         "calibration": "calibration.json",
         "truth": "truth.parquet",
-        "replay": f"safear run --source rosbag:{out} --preop {out / 'preop.stl'} --hand-eye {out / 'hand_eye.json'}"
-                  f" --hand-hand {out / 'hand_hand.json'}",
+        "replay": replay_command(out, frames=len(rows), preop=preop is not None, out=replay_out),
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return out
 
 
-def export_rosbag(cfg: Any, out_dir: str | Path, frames: int | None, *, scale: float = 0.5, **options: Any) -> Path:
+def replay_command(bag_dir: str | Path, *, frames: int, preop: bool = True, out: str | Path | None = None) -> str:
+    """The ``safear run`` command line that replays the bag at ``bag_dir`` with its true calibration parts and
+    pre-op model, ``frames`` frames, into ``out`` (default ``<bag_dir>_replay``); absolute paths.
+
+    Spelled and checked by the CLI's own parser (``server.cli.command_line``), so that the manifest's command
+    cannot drift from the options ``safear run`` accepts: a renamed option fails the export, not the user."""
+    from server.cli import command_line  # the CLI is the one place the options are spelled
+
+    bag = Path(bag_dir).resolve()
+    values: dict[str, Any] = {"source": f"rosbag:{bag}", "hand_eye": bag / "hand_eye.json",
+                              "hand_hand": bag / "hand_hand.json", "frames": int(frames),
+                              "out": Path(out).resolve() if out is not None else bag.with_name(bag.name + "_replay")}
+    if preop:
+        values["preop"] = bag / "preop.stl"
+    return command_line("run", **values)
+
+
+def export_rosbag(cfg: Any, out_dir: str | Path, frames: int | None, *, scale: float | None = None,
+                  progress: bool = True, **options: Any) -> Path:
     """Render ``frames`` simulated frames (``SimSource(cfg, scale=scale, frames=frames)``) into a ROS 2 bag at
-    ``out_dir`` (see the module docstring; ``options`` go to ``export_source_rosbag``). Topic names follow
-    ``cfg.ros`` when the config has that section."""
+    ``out_dir`` (see the module docstring; ``options`` go to ``export_source_rosbag``). ``scale`` None:
+    ``[sim] export_scale`` (the same default as the dataset export). Topic names follow ``cfg.ros`` when the
+    config has that section; ``truth.parquet`` carries the task phases, as the dataset's does."""
     from pipeline.sources.sim import SimSource
 
+    scale = cfg.sim.export_scale if scale is None else float(scale)
     source = SimSource(cfg, scale=scale, frames=frames)
     ros = getattr(cfg, "ros", None)
     topics = RosTopics.from_config(ros) if ros is not None else RosTopics()
-    return export_source_rosbag(source, out_dir, topics=topics, **options)
+
+    def phases(seq: int) -> tuple[str, str]:
+        st = source.state(seq)
+        return st.psm1.phase, st.psm2.phase
+
+    return export_source_rosbag(source, out_dir, topics=topics, phases=phases, progress=progress, **options)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation

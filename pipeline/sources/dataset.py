@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from pipeline.geometry.calibration import CalibrationError, StereoCalibration
+from pipeline.tables import matrix_from_row, vector_from_row
 from pipeline.types import FrameTruth, PsmKinematics, StereoFrame
 
 FORMAT = "safear.simdataset/1"
@@ -118,8 +119,8 @@ class DatasetSource:
         if row is None:
             return None
         try:
-            T = np.array([[row[f"{arm}_T_ecm_tip_{i}{j}"] for j in range(4)] for i in range(4)], np.float64)
-            rcm = np.array([row[f"{arm}_rcm_ecm_{a}"] for a in "xyz"], np.float64)
+            T = matrix_from_row(row, f"{arm}_T_ecm_tip")
+            rcm = vector_from_row(row, f"{arm}_rcm_ecm")
             stamp = float(row[f"{arm}_stamp_s"])
         except (KeyError, TypeError, ValueError):
             return None
@@ -137,7 +138,7 @@ class DatasetSource:
                 arrays = {k: z[k] for k in ("depth_m", "disparity_px", "vessel_mask", "instrument_mask")}
 
             def vec(name: str) -> np.ndarray:
-                return np.array([row[f"{name}_{a}"] for a in "xyz"], np.float64)
+                return vector_from_row(row, name)
 
             return FrameTruth(
                 depth_m=arrays["depth_m"], disparity_px=arrays["disparity_px"],

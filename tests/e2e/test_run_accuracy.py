@@ -18,7 +18,7 @@ def test_short_sim_run_accuracy(cfg, tmp_path):
     for name in ("overlay_left.mp4", "overlay_right.mp4", "frames.parquet", "summary.json"):
         assert (tmp_path / name).stat().st_size > 0, name
     on_disk = json.loads((tmp_path / "summary.json").read_text())
-    for key in ("frames", "fps", "stage_ms", "distance_error_mm", "registration_error_mm", "reconstruction", "segmentation"):
+    for key in ("frames", "per_frame_fps", "throughput_fps", "stage_ms", "distance_error_mm", "registration_error_mm", "reconstruction", "segmentation"):
         assert key in on_disk
     assert on_disk["frames"] == 80
     d = summary["distance_error_mm"]

@@ -14,10 +14,10 @@ from server.run import json_safe, summarize
 def _row(seq, est1, true1, est2, true2, reg_m=0.001, mae=0.5, dice=0.9, total_ms=50.0):
     row = {"seq": seq, "status": "OK", "psm1_distance_m": est1, "true_psm1_distance_m": true1,
            "psm2_distance_m": est2, "true_psm2_distance_m": true2, "registration_error_m": reg_m,
-           "vessel_depth_mae_mm": mae, "vessel_depth_rmse_mm": 2 * mae, "dice": dice}
+           "vessel_depth_mae_m": mae * 1e-3, "vessel_depth_rmse_m": 2 * mae * 1e-3, "dice": dice}
     for s in STAGES:
-        row[f"ms_{s}"] = 1.0
-    row["ms_total"] = total_ms
+        row[f"time_{s}_s"] = 1e-3
+    row["time_total_s"] = total_ms * 1e-3
     return row
 
 
@@ -43,7 +43,18 @@ def test_summary_hand_values():
     assert s["reconstruction"]["rmse_mm"] == pytest.approx(1.0)
     assert s["segmentation"]["dice"] == pytest.approx(0.9)
     assert s["risk_zone_frames"] == 3
-    assert s["frames"] == 4 and s["fps"] == pytest.approx(20.0) and s["wall_fps"] == pytest.approx(2.0)
+    assert s["frames"] == 4 and s["per_frame_fps"] == pytest.approx(20.0) and s["throughput_fps"] == pytest.approx(2.0)
+    assert s["stage_ms"]["total"] == pytest.approx(50.0)
+    assert "fps" not in s and "wall_fps" not in s
+
+
+def test_per_frame_fps_is_the_median_frame_and_throughput_the_wall_time():
+    """Named for what they are: ``per_frame_fps`` = 1000 / the median frame's ms (one 1 s outlier does not
+    move it; the old mean-based ``fps`` gave 2.9), ``throughput_fps`` = frames / wall seconds."""
+    rows = [_row(k, 0.05, 0.05, 0.05, 0.05, total_ms=ms) for k, ms in enumerate([40.0, 50.0, 50.0, 50.0, 60.0, 1000.0])]
+    s = summarize(rows, wall_s=0.25, risk_m=0.03)
+    assert s["per_frame_fps"] == pytest.approx(1e3 / 50.0)
+    assert s["throughput_fps"] == pytest.approx(6 / 0.25)
     assert s["stage_ms"]["total"] == pytest.approx(50.0)
 
 

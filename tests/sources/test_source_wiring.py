@@ -100,6 +100,6 @@ def test_evaluation_replay_without_video_gives_the_same_rows(cfg, tmp_path):
     assert (tmp_path / "full" / "overlay_left.mp4").is_file()
     assert not list((tmp_path / "fast").glob("*.mp4"))
     a, b = (pd.read_parquet(tmp_path / d / "frames.parquet") for d in ("full", "fast"))
-    assert (b["ms_rendering"] == 0).all() and (a["ms_rendering"] > 0).all()
+    assert (b["time_rendering_s"] == 0).all() and (a["time_rendering_s"] > 0).all()
     for col in ("status", "psm1_distance_m", "psm2_distance_m", "psm1_cloud_distance_m", "vessel_points"):
         pd.testing.assert_series_equal(a[col], b[col], check_exact=False, atol=2e-4)
