@@ -74,7 +74,7 @@ TRUTH_VECTORS = ("psm1_tip_ecm", "psm1_rcm_ecm", "psm2_tip_ecm", "psm2_rcm_ecm")
 
 def truth_schema() -> pa.Schema:
     """Columns and types of ``truth.parquet``, the same for the dataset and the ROS bag export (both write
-    through ``truth_row`` / ``write_truth_table``; a test compares the two files' schemas)."""
+    through ``truth_row`` and this schema; a test compares the two files' schemas)."""
     fields = [("seq", pa.int64()), ("stamp_ns", pa.int64()), ("stamp_s", pa.float64()),
               ("psm1_distance_m", pa.float64()), ("psm2_distance_m", pa.float64())]
     for name in TRUTH_VECTORS:

@@ -132,8 +132,8 @@ class TestExportRoundTrip:
         kin = pd.read_parquet(dataset / "kinematics.parquet")
         truth = pd.read_parquet(dataset / "truth.parquet")
         assert list(kin["seq"]) == list(truth["seq"]) == list(range(EXPORTED))
-        assert {"psm1_T_ecm_tip_03", "psm2_rcm_ecm_z", "stamp_ns"} <= set(kin.columns)
-        assert {"psm1_distance_m", "psm2_tip_ecm_x", "psm1_phase"} <= set(truth.columns)
+        assert {"psm1_T_ecm_tip_03", "psm2_rcm_ecm_z_m", "stamp_ns"} <= set(kin.columns)
+        assert {"psm1_distance_m", "psm2_tip_ecm_x_m", "psm1_phase"} <= set(truth.columns)
 
     def test_identical_frames(self, dataset, source640, frame_of):
         ds = DatasetSource(dataset)
