@@ -7,9 +7,10 @@ conventions, so that the whole replay path (``--source rosbag:DIR``) is tested a
 - ``hand_eye.json`` (4x4 ``T_lcam_ecm``, m) and ``hand_hand.json`` (4x4 ``T_psm2_psm1``, m): the true transforms,
   in the ``--hand-eye`` / ``--hand-hand`` format (``pipeline/sources/overrides.py``);
 - ``calibration.json``: the full true calibration (docs/calibration.md), for runs without camera_info;
-- ``truth.parquet``: per frame ``seq, stamp_ns``, true ``psm{1,2}_distance_m``, tips and RCMs in ecm (m) and
-  ``T_ecm_preop`` (16 columns ``T_ecm_preop_00`` .. ``_33``);
-- ``manifest.json``: what was written, and the replay command.
+- ``truth.parquet``: per frame ``seq, stamp_ns`` (the left image's header stamp), true ``psm{1,2}_distance_m``,
+  tips and RCMs in ecm (m), ``T_ecm_preop`` (16 columns ``T_ecm_preop_00`` .. ``_33``, row-major) and the task
+  phases: the dataset export's schema exactly (``pipeline.sim.export.truth_schema``, docs/dataset.md);
+- ``manifest.json``: what was written, and the ``safear run`` command that replays it (``replay_command``).
 
 Topics (``RosTopics`` defaults): per frame both eyes' images (CompressedImage JPEG by default, or raw bgr8 Image)
 and camera_info (K, D, R, P exactly as ROS ``camera_calibration`` writes them, from ``cv2.stereoRectify``); tip
