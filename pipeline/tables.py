@@ -16,11 +16,24 @@ This module is pure (names and values, no I/O).
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+import re
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
 AXES = ("x", "y", "z")
+# Dimensionless values, counts and labels of SafeAR's tables: the only names without a unit or a matrix index.
+UNITLESS_COLUMNS = frozenset({
+    "seq", "status", "status_code", "registration_mode", "fitness", "vessel_points", "messages", "dice",
+    "psm1_source", "psm2_source", "psm1_phase", "psm2_phase",
+})
+_UNIT = re.compile(r"_(m|s|ns)$")
+_MATRIX = re.compile(r"(^|_)T_[a-z0-9]+_[a-z0-9_]+_[0-3][0-3]$")
+
+
+def rule_violations(names: Iterable[str]) -> list[str]:
+    """The column names that break the rule (no unit suffix, no matrix index, not a known unitless name)."""
+    return [n for n in names if not (n in UNITLESS_COLUMNS or _UNIT.search(n) or _MATRIX.search(n))]
 
 
 def matrix_columns(name: str) -> list[str]:

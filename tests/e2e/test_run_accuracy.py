@@ -7,6 +7,7 @@ import json
 import pandas as pd
 import pytest
 
+from pipeline.tables import rule_violations
 from server.run import run_headless
 
 
@@ -28,6 +29,7 @@ def test_short_sim_run_accuracy(cfg, tmp_path):
     assert summary["reconstruction"]["mae_mm"] <= 3.0
     assert summary["segmentation"]["dice"] >= 0.8
     df = pd.read_parquet(tmp_path / "frames.parquet")
+    assert not rule_violations(df.columns), "docs/dataset.md column rules"  # with the truth columns too
     assert len(df) == 80
     for col in ("stamp_ns", "psm1_distance_m", "psm2_distance_m", "status", "true_psm1_distance_m"):
         assert col in df.columns

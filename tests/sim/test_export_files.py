@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import re
 import shlex
 
 import numpy as np
@@ -16,24 +15,25 @@ import pytest
 
 from pipeline.sim.export import export_dataset
 from pipeline.sim.export_rosbag import export_rosbag
-from pipeline.tables import matrix_columns
+from pipeline.tables import matrix_columns, rule_violations
 
 FRAMES = 3
-# Dimensionless values, counts and labels: the only columns without a unit suffix or a matrix index.
-UNITLESS = {"seq", "status", "status_code", "registration_mode", "fitness", "vessel_points", "messages", "dice",
-            "psm1_source", "psm2_source", "psm1_phase", "psm2_phase"}
-UNIT = re.compile(r"_(m|s|ns)$")
-MATRIX = re.compile(r"(^|_)T_[a-z0-9]+_[a-z0-9_]+_[0-3][0-3]$")
 
 
 def assert_column_rule(path) -> None:
     """Every column of the parquet file at ``path`` follows docs/dataset.md "Column rules"."""
     schema = pq.read_schema(path)
-    bad = [n for n in schema.names if not (n in UNITLESS or UNIT.search(n) or MATRIX.search(n))]
+    bad = rule_violations(schema.names)
     assert not bad, f"{path.name}: columns without a unit suffix or matrix index: {bad}"
     nested = [f.name for f in schema if str(f.type).startswith(("list", "large_list", "struct"))]
     assert not nested, f"{path.name}: nested columns (a matrix is 16 scalar columns): {nested}"
     assert not [n for n in schema.names if n.endswith("_mm") or n.startswith("ms_")], "mm / ms belong in reports"
+
+
+def test_rule_checker_known_answers():
+    names = ["psm1_tip_x", "T_ecm_preop", "ms_total", "vessel_depth_mae_mm", "T_ecm_preop_4",
+             "psm1_tip_ecm_x_m", "T_ecm_preop_33", "psm1_T_ecm_tip_03", "seq", "stamp_ns", "time_total_s"]
+    assert rule_violations(names) == ["psm1_tip_x", "T_ecm_preop", "ms_total", "vessel_depth_mae_mm", "T_ecm_preop_4"]
 
 
 @pytest.fixture(scope="module")
