@@ -28,7 +28,7 @@ class VideoWriter:
         fps: frame rate, Hz (stored as a rational, e.g. 30 or 30000/1001).
         size: (width, height) px of every frame; odd sizes are padded by one edge pixel (yuv420p needs even).
         crf: x264 constant rate factor (18 visually lossless .. 28 small); 20 keeps the gauges' digits sharp.
-        preset: x264 speed preset; "veryfast" costs about 4.4 CPU-ms a 640x360 frame (mp4v: 1.3).
+        preset: x264 speed preset; "veryfast" costs about 3-3.7 CPU-ms a 640x360 frame (mp4v: 1.3-1.5).
 
     Attributes: ``codec`` ("h264" or "mp4v"), ``warning`` (None, or why the fallback was taken), ``frames``.
     Has ``write(img)`` and ``release()`` like ``cv2.VideoWriter``.
@@ -68,8 +68,6 @@ class VideoWriter:
         stream.options = {"crf": str(int(crf)), "preset": preset}
         self._stream = stream
         self._av = av
-        flags = av.video.reformatter.Interpolation
-        self._interpolation = flags.BICUBIC | flags.ACCURATE_RND | flags.FULL_CHR_H_INT
 
     def write(self, img: np.ndarray) -> None:
         """Append one (height, width, 3) BGR uint8 frame of the writer's size."""
@@ -81,10 +79,10 @@ class VideoWriter:
             if self._even != self.size:
                 img = cv2.copyMakeBorder(img, 0, self._even[1] - self.size[1], 0, self._even[0] - self.size[0],
                                          cv2.BORDER_REPLICATE)
-            frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="bgr24")
-            # BT.601 limited range, as decoders assume for untagged H.264; swscale's default rounding shifts
-            # colours by 1-2 grey levels, its accurate mode keeps them (a gauge's red stays the red drawn).
-            frame = frame.reformat(format="yuv420p", interpolation=self._interpolation)
+            # OpenCV's I420 is BT.601 limited range, what decoders assume for untagged H.264, and rounds as
+            # swscale's accurate mode does (its default mode shifts colours by 1-2 levels) at a seventh of the cost.
+            yuv = cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420)
+            frame = self._av.VideoFrame.from_ndarray(yuv, format="yuv420p")
             frame.pts = self.frames
             for packet in self._stream.encode(frame):
                 self._container.mux(packet)
