@@ -221,7 +221,7 @@ def run_headless(
     preop_points = pipe.preop.vertices if pipe.preop is not None else None
     w, h = pipe.rectified.size
     fps = float(getattr(src, "fps", 30.0) or 30.0)
-    writers = [VideoWriter(out / f"overlay_{eye}.mp4", fps=fps, size=(w, h)) for eye in ("left", "right")] if video else []
+    writers = [VideoWriter(out / f"overlay_{e}.mp4", fps=fps, size=(w, h)) for e in ("left", "right")] if video else []
     rows: list[dict[str, Any]] = []
     total = frames if frames is not None else getattr(src, "num_frames", None)
     igtl = _start_igtl(cfg, pipe)

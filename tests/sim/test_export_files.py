@@ -77,7 +77,8 @@ def test_dataset_and_bag_truth_share_one_schema(exports):
         assert len(table) == FRAMES and table["stamp_ns"].dtype == np.int64
         assert table["psm1_phase"].notna().all()  # the bag's truth carries the task phases too
         T = table[matrix_columns("T_ecm_preop")].to_numpy().reshape(-1, 4, 4)
-        assert np.allclose(T[:, 3], [0, 0, 0, 1]) and np.allclose(T[:, :3, :3] @ T[:, :3, :3].transpose(0, 2, 1), np.eye(3))
+        R = T[:, :3, :3]
+        assert np.allclose(T[:, 3], [0, 0, 0, 1]) and np.allclose(R @ R.transpose(0, 2, 1), np.eye(3))
     truth_ds, truth_bag = pd.read_parquet(ds / "truth.parquet"), pd.read_parquet(bag / "truth.parquet")
     cols = [c for c in truth_ds.columns if c not in ("stamp_ns", "stamp_s")]
     pd.testing.assert_frame_equal(truth_ds[cols], truth_bag[cols])  # the same frames' truth, the same values
@@ -140,4 +141,5 @@ def test_replay_command_refuses_an_option_run_does_not_have():
 
     with pytest.raises(ValueError, match="no option"):
         command_line("run", source="sim", max_frames=3)
-    assert shlex.split(command_line("run", source="rosbag:/a b", frames=2, out="/o"))[2:4] == ["--source", "rosbag:/a b"]
+    line = command_line("run", source="rosbag:/a b", frames=2, out="/o")
+    assert shlex.split(line)[2:4] == ["--source", "rosbag:/a b"]  # quoted for the shell
