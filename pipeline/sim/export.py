@@ -21,7 +21,7 @@ from pipeline.sim.scene import INSTRUMENT_RADIUS_M
 from pipeline.tables import matrix_columns, matrix_values, stamp_ns_of, vector_columns, vector_values
 from pipeline.types import FrameTruth, PsmKinematics, StereoFrame
 
-FORMAT = "safear.simdataset/1"
+FORMAT = "safear.simdataset/2"  # /2: the column rules of docs/dataset.md
 ARMS = ("psm1", "psm2")
 
 

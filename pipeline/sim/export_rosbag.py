@@ -38,7 +38,7 @@ from pipeline.geometry.transforms import make_T
 from pipeline.sim.export import truth_row, truth_schema, write_table
 from pipeline.sources.ros_common import RosTopics, compressed_topic, matrix_to_quat, quat_to_matrix, slerp
 
-FORMAT = "safear.rosbag_export/1"
+FORMAT = "safear.rosbag_export/2"  # /2: truth.parquet in the dataset's schema
 
 
 # ---------------------------------------------------------------------------------------------- message builders

@@ -22,7 +22,7 @@ from pipeline.geometry.calibration import CalibrationError, StereoCalibration
 from pipeline.tables import matrix_from_row, vector_from_row
 from pipeline.types import FrameTruth, PsmKinematics, StereoFrame
 
-FORMAT = "safear.simdataset/1"
+FORMAT = "safear.simdataset/2"
 log = logging.getLogger(__name__)
 
 
@@ -46,7 +46,11 @@ class DatasetSource:
         self.path = Path(path)
         manifest = self._json("dataset.json")
         if manifest.get("format") != FORMAT:
-            raise DatasetError(f"{self.path / 'dataset.json'}: format is {manifest.get('format')!r}, expected {FORMAT!r}")
+            # /1 named its table columns before the column rules (docs/dataset.md): read with today's names, its
+            # kinematics and truth would all look missing; refuse it instead.
+            hint = "; re-export it with `safear sim export`" if manifest.get("format") == "safear.simdataset/1" else ""
+            raise DatasetError(f"{self.path / 'dataset.json'}: format is {manifest.get('format')!r}, expected "
+                               f"{FORMAT!r}{hint}")
         truth = self._json("truth.json")
         try:
             self.calibration = StereoCalibration.load(self.path / "calibration.json")

@@ -84,6 +84,23 @@ def test_dataset_and_bag_truth_share_one_schema(exports):
     pd.testing.assert_frame_equal(truth_ds[cols], truth_bag[cols])  # the same frames' truth, the same values
 
 
+def test_a_dataset_written_before_the_rule_is_refused_not_read_as_missing(exports, tmp_path):
+    """A /1 dataset read with today's column names would yield every frame without kinematics or truth."""
+    import shutil
+
+    from pipeline.sources.dataset import DatasetError, DatasetSource
+
+    ds, _ = exports
+    old = tmp_path / "old"
+    shutil.copytree(ds, old)
+    meta = json.loads((old / "dataset.json").read_text())
+    (old / "dataset.json").write_text(json.dumps({**meta, "format": "safear.simdataset/1"}))
+    with pytest.raises(DatasetError, match="re-export"):
+        DatasetSource(old)
+    frames = list(DatasetSource(ds))
+    assert len(frames) == FRAMES and all(f.psm1 is not None and f.truth is not None for f in frames)
+
+
 def test_export_tables_follow_the_column_rule(exports):
     ds, bag = exports
     for path in (ds / "kinematics.parquet", ds / "truth.parquet", bag / "truth.parquet"):
