@@ -19,9 +19,10 @@ import cv2
 import numpy as np
 
 from pipeline.geometry.calibration import CalibrationError, StereoCalibration
+from pipeline.tables import matrix_from_row, vector_from_row
 from pipeline.types import FrameTruth, PsmKinematics, StereoFrame
 
-FORMAT = "safear.simdataset/1"
+FORMAT = "safear.simdataset/2"
 log = logging.getLogger(__name__)
 
 
@@ -45,7 +46,11 @@ class DatasetSource:
         self.path = Path(path)
         manifest = self._json("dataset.json")
         if manifest.get("format") != FORMAT:
-            raise DatasetError(f"{self.path / 'dataset.json'}: format is {manifest.get('format')!r}, expected {FORMAT!r}")
+            # /1 named its table columns before the column rules (docs/dataset.md): read with today's names, its
+            # kinematics and truth would all look missing; refuse it instead.
+            hint = "; re-export it with `safear sim export`" if manifest.get("format") == "safear.simdataset/1" else ""
+            raise DatasetError(f"{self.path / 'dataset.json'}: format is {manifest.get('format')!r}, expected "
+                               f"{FORMAT!r}{hint}")
         truth = self._json("truth.json")
         try:
             self.calibration = StereoCalibration.load(self.path / "calibration.json")
@@ -118,8 +123,8 @@ class DatasetSource:
         if row is None:
             return None
         try:
-            T = np.array([[row[f"{arm}_T_ecm_tip_{i}{j}"] for j in range(4)] for i in range(4)], np.float64)
-            rcm = np.array([row[f"{arm}_rcm_ecm_{a}"] for a in "xyz"], np.float64)
+            T = matrix_from_row(row, f"{arm}_T_ecm_tip")
+            rcm = vector_from_row(row, f"{arm}_rcm_ecm")
             stamp = float(row[f"{arm}_stamp_s"])
         except (KeyError, TypeError, ValueError):
             return None
@@ -137,7 +142,7 @@ class DatasetSource:
                 arrays = {k: z[k] for k in ("depth_m", "disparity_px", "vessel_mask", "instrument_mask")}
 
             def vec(name: str) -> np.ndarray:
-                return np.array([row[f"{name}_{a}"] for a in "xyz"], np.float64)
+                return vector_from_row(row, name)
 
             return FrameTruth(
                 depth_m=arrays["depth_m"], disparity_px=arrays["disparity_px"],

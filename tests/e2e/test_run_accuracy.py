@@ -7,6 +7,7 @@ import json
 import pandas as pd
 import pytest
 
+from pipeline.tables import rule_violations
 from server.run import run_headless
 
 
@@ -18,7 +19,7 @@ def test_short_sim_run_accuracy(cfg, tmp_path):
     for name in ("overlay_left.mp4", "overlay_right.mp4", "frames.parquet", "summary.json"):
         assert (tmp_path / name).stat().st_size > 0, name
     on_disk = json.loads((tmp_path / "summary.json").read_text())
-    for key in ("frames", "fps", "stage_ms", "distance_error_mm", "registration_error_mm", "reconstruction", "segmentation"):
+    for key in ("frames", "per_frame_fps", "throughput_fps", "stage_ms", "distance_error_mm", "registration_error_mm", "reconstruction", "segmentation"):
         assert key in on_disk
     assert on_disk["frames"] == 80
     d = summary["distance_error_mm"]
@@ -28,6 +29,7 @@ def test_short_sim_run_accuracy(cfg, tmp_path):
     assert summary["reconstruction"]["mae_mm"] <= 3.0
     assert summary["segmentation"]["dice"] >= 0.8
     df = pd.read_parquet(tmp_path / "frames.parquet")
+    assert not rule_violations(df.columns), "docs/dataset.md column rules"  # with the truth columns too
     assert len(df) == 80
     for col in ("stamp_ns", "psm1_distance_m", "psm2_distance_m", "status", "true_psm1_distance_m"):
         assert col in df.columns
