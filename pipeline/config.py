@@ -15,6 +15,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 from pipeline.distance.capsule import DistanceConfig
+from pipeline.geometry.camera_calibration import CameraCalibrationConfig
 from pipeline.perception.disparity import DisparityConfig
 from pipeline.perception.preprocess import CameraConfig
 from pipeline.perception.reconstruction import ReconstructionConfig
@@ -89,6 +90,7 @@ class SafeARConfig(BaseModel):
     study: StudyConfig = StudyConfig()
     ros: RosConfig = RosConfig()
     igtl: IgtlConfig = IgtlConfig()
+    calibration: CameraCalibrationConfig = CameraCalibrationConfig()
 
     def updated(self, overrides: dict[str, Any]) -> "SafeARConfig":
         """A copy with ``{"section": {"key": value}}`` merged in and re-validated."""

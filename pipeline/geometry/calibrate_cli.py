@@ -37,6 +37,8 @@ from pipeline.geometry.calibration import CalibrationError, StereoCalibration
 from pipeline.geometry.camera_calibration import (
     Board,
     CalibrationInputError,
+    CameraCalibrationConfig,
+    CameraCalibrationResult,
     calibrate_camera,
     now_iso,
     with_camera,
@@ -44,6 +46,7 @@ from pipeline.geometry.camera_calibration import (
 from pipeline.geometry.hand_eye import detect_hand_eye_corners, solve_hand_eye
 from pipeline.geometry.hand_hand import calibrate_hand_hand
 from pipeline.geometry.transforms import invert, rotation_angle_deg, transform_points
+from pipeline.geometry.units import SQUARE_RANGE_M, WORKSPACE_M, UnitError, check_length_m
 from pipeline.sim.config import SimConfig
 
 DEFAULT_OUT = Path("calibration.json")
@@ -149,20 +152,35 @@ def _columns(header: list[str], data: np.ndarray, names: Sequence[str], path: st
     return data[:, [header.index(n) for n in names]]
 
 
+def check_points_m(points: np.ndarray, *, name: str) -> None:
+    """The units rule for a file of positions in metres: no finite coordinate beyond ``WORKSPACE_M`` (2 m).
+
+    Raises:
+        UnitError: the file is probably in millimetres (the message names it).
+    """
+    p = np.asarray(points, np.float64)
+    finite = p[np.isfinite(p)]
+    if finite.size:
+        check_length_m(float(np.max(np.abs(finite))), name=f"{name}: largest coordinate", hi_m=WORKSPACE_M)
+
+
 def read_hand_hand_points(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(psm1 (N, 3) m, psm2 (N, 3) m) from a CSV with columns psm1_x_m, psm1_y_m, psm1_z_m, psm2_x_m, psm2_y_m,
-    psm2_z_m (extra columns ignored). A row with a missing PSM value keeps NaN there (the solver names it)."""
+    psm2_z_m (extra columns ignored). A row with a missing PSM value keeps NaN there (the solver names it).
+    Coordinates beyond 2 m are refused (``check_points_m``: a file in millimetres)."""
     header, data = _read_csv(path, "hand-hand")
     psm1 = _columns(header, data, ("psm1_x_m", "psm1_y_m", "psm1_z_m"), path, "hand-hand")
     psm2 = _columns(header, data, ("psm2_x_m", "psm2_y_m", "psm2_z_m"), path, "hand-hand")
+    check_points_m(np.concatenate([psm1, psm2]), name=f"hand-hand points file {path}")
     return psm1, psm2
 
 
 def read_hand_eye_points(path: str | Path) -> np.ndarray:
     """(N, 3) m PSM2 tip positions from a CSV with columns x_m, y_m, z_m, ordered by the ``corner`` column
-    when present (corner k = canonical inner corner k)."""
+    when present (corner k = canonical inner corner k). Coordinates beyond 2 m are refused (``check_points_m``)."""
     header, data = _read_csv(path, "hand-eye")
     pts = _columns(header, data, ("x_m", "y_m", "z_m"), path, "hand-eye")
+    check_points_m(pts, name=f"hand-eye points file {path}")
     if "corner" in header:
         idx = data[:, header.index("corner")]
         if not np.all(np.isfinite(idx)) or len(set(idx.astype(int).tolist())) != len(idx):
@@ -292,6 +310,19 @@ def _emit(result: dict[str, Any], json_out: bool) -> None:
     for key, unit in (("e_cam_px", "px"), ("e_hand_hand_mm", "mm"), ("e_hand_eye_px", "px")):
         if key in result:
             lines.append(f"  {key:16s} {result[key]:.3f} {unit}")
+    cam = result if "per_view" in result else result.get("camera", {})
+    if "per_view" in cam:
+        boot = cam.get("uncertainty", {}).get("bootstrap", {})
+        sd = f" +- {boot['baseline_mm']:.3f} (bootstrap SD)" if "baseline_mm" in boot else ""
+        lines.append(f"  pairs kept       {cam['views_used']} of {len(cam['per_view'])} with the board found; "
+                     f"baseline {cam['baseline_mm']:.3f}{sd} mm, fx {cam['focal_px']['left'][0]:.1f} / "
+                     f"{cam['focal_px']['right'][0]:.1f} px")
+        for name, why in cam.get("views_dropped", {}).items():
+            lines.append(f"  dropped {name}: {why}")
+        for name, why in cam.get("views_skipped", {}).items():
+            lines.append(f"  skipped {name}: {why}")
+    for f in result.get("report_files", []):
+        lines.append(f"  report: {f}")
     vt = result.get("vs_truth")
     if vt:
         lines.append("  vs truth: " + ", ".join(f"{k} {v:+.4g}" for k, v in _flat(vt).items()))
@@ -311,29 +342,55 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------------------- steps
-def _camera_step(images_dir: Path, board: Board, square: float) -> tuple[StereoCalibration, dict[str, Any]]:
+def check_square_m(square: float) -> float:
+    """``--square`` under the shared units rule (0.2 mm to 20 cm, in metres)."""
+    return check_length_m(square, name="--square (the chessboard's square side)", lo_m=SQUARE_RANGE_M[0],
+                          hi_m=SQUARE_RANGE_M[1])
+
+
+def _camera_step(images_dir: Path, board: Board, square: float, *,
+                 config: CameraCalibrationConfig = CameraCalibrationConfig(), progress: bool = False,
+                 ) -> tuple[StereoCalibration, dict[str, Any], CameraCalibrationResult, dict[int, str]]:
+    """Calibrate the pairs in ``images_dir``: (calibration, printed figures, full result, pair index -> name)."""
+    check_square_m(square)
     pairs = find_stereo_pairs(images_dir)
     left = [_read_gray(a) for a, _ in pairs]
     right = [_read_gray(b) for _, b in pairs]
-    res = calibrate_camera(left, right, board=board, square_m=square)
+    res = calibrate_camera(left, right, board=board, square_m=square, config=config, progress=progress)
+    names = {i: pairs[i][0].name for i in range(len(pairs))}
     c = res.calibration
+    report = res.report()
+    per_view = [{"image": names[p["index"]], **p} for p in report["per_view"]]
+    # Images in the report, not indices: what the file names, a lab can look at.
+    report = report | {
+        "per_view": per_view,
+        "dropped": {names[int(k)]: v for k, v in report["dropped"].items()},
+        "not_found": {names[int(k)]: v for k, v in report["not_found"].items()},
+    }
+    c = replace(c, report={"camera": report})
     info: dict[str, Any] = {
         "e_cam_px": res.e_cam_px,
         "e_left_px": res.e_left_px,
         "e_right_px": res.e_right_px,
         "views_used": len(res.views_used),
         "views_skipped": {pairs[k][0].name: v for k, v in res.views_skipped.items()},
+        "views_dropped": {pairs[k][0].name: v for k, v in res.views_dropped.items()},
         "image_size": list(c.image_size),
         "focal_px": {"left": [float(c.K_left[0, 0]), float(c.K_left[1, 1])],
                      "right": [float(c.K_right[0, 0]), float(c.K_right[1, 1])]},
+        "principal_point_px": {"left": [float(c.K_left[0, 2]), float(c.K_left[1, 2])],
+                               "right": [float(c.K_right[0, 2]), float(c.K_right[1, 2])]},
         "baseline_mm": c.baseline_m * 1e3,
         "stereo_mode": res.stereo_mode,
+        "per_view": per_view,
+        "rejection": res.rejection,
+        "uncertainty": res.uncertainty,
     }
     truth = find_truth(images_dir)
     tc = _truth_calibration(truth) if truth else None
     if tc is not None:
         info["vs_truth"] = camera_vs_truth(c, tc)
-    return c, info
+    return c, info, res, names
 
 
 def _hand_hand_step(points_file: Path) -> tuple[np.ndarray, dict[str, Any]]:
@@ -387,13 +444,20 @@ def cmd_camera(
     square: float = 0.01,
     out: str | Path | None = None,
     json_out: bool = False,
+    *,
+    report_dir: str | Path | None = None,
+    config: CameraCalibrationConfig = CameraCalibrationConfig(),
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """``safear calibrate camera``: mono + stereo calibration from the pairs in ``images_dir``.
+    """``safear calibrate camera``: mono + stereo calibration with outlier rejection from the pairs in
+    ``images_dir``.
 
     Writes ``out`` (default ./calibration.json); an existing file there keeps its hand-hand and hand-eye parts.
+    ``report_dir``: also write the report PNGs there (``calibration_report.write_report``).
     """
     out_path = Path(out) if out is not None else DEFAULT_OUT
-    cam, info = _camera_step(Path(images_dir), parse_board(board), float(square))
+    board_t = parse_board(board)
+    cam, info, res, names = _camera_step(Path(images_dir), board_t, float(square), config=config, progress=progress)
     base = StereoCalibration.load(out_path) if out_path.is_file() else None
     calib = with_camera(base, cam)
     warnings = []
@@ -406,6 +470,11 @@ def cmd_camera(
     _save(calib, out_path)
     result = {"command": "camera", "calibration_file": str(out_path), **info,
               "measured_at": calib.measured_at.get("camera", "")}
+    if report_dir is not None:
+        from pipeline.geometry.calibration_report import write_report
+
+        result["report_files"] = [str(p) for p in write_report(res, report_dir, board=board_t, names=names)]
+    warnings += res.rejection.get("warnings", [])
     if warnings:
         result["warnings"] = warnings
     _emit(result, json_out)
@@ -460,13 +529,16 @@ def _dataset_board(data_dir: Path) -> tuple[Board, float]:
     if f.is_file():
         try:
             d = json.loads(f.read_text())
-            return parse_board(d.get("board", (9, 6))), float(d.get("square_m", 0.01))
+            board, square = parse_board(d.get("board", (9, 6))), float(d.get("square_m", 0.01))
         except (json.JSONDecodeError, TypeError, ValueError) as exc:
             raise CalibrationInputError(f"calibrate all: {f} is not a valid data set description: {exc}") from exc
+        check_length_m(square, name=f"{f}: square_m", lo_m=SQUARE_RANGE_M[0], hi_m=SQUARE_RANGE_M[1])
+        return board, square
     return (9, 6), 0.01
 
 
-def cmd_all(data_dir: str | Path, out: str | Path | None = None, json_out: bool = False) -> dict[str, Any]:
+def cmd_all(data_dir: str | Path, out: str | Path | None = None, json_out: bool = False, *,
+            progress: bool = False) -> dict[str, Any]:
     """``safear calibrate all``: camera, hand-hand and hand-eye on a data set laid out as ``safear sim calibration``
     writes it (``camera/``, ``hand_hand/points.csv``, ``hand_eye/left.png`` + ``points.csv``); writes ``out``
     (default ``DIR/calibration.json``) once, after all three succeeded."""
@@ -475,7 +547,7 @@ def cmd_all(data_dir: str | Path, out: str | Path | None = None, json_out: bool 
         raise CalibrationInputError(f"calibrate all: data folder {d} does not exist")
     out_path = Path(out) if out is not None else d / "calibration.json"
     board, square = _dataset_board(d)
-    cam, cam_info = _camera_step(d / "camera", board, square)
+    cam, cam_info, _res, _names = _camera_step(d / "camera", board, square, progress=progress)
     T_hh, hh_info = _hand_hand_step(d / "hand_hand" / "points.csv")
     T_he, he_info = _hand_eye_step(d / "hand_eye", d / "hand_eye" / "points.csv", cam, board)
     t_hh, t_he = now_iso(), now_iso()
@@ -503,6 +575,73 @@ def cmd_all(data_dir: str | Path, out: str | Path | None = None, json_out: bool 
     return result
 
 
+def _write_yaml(path: Path, doc: dict[str, Any]) -> None:
+    import yaml
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=1000))
+    os.replace(tmp, path)
+
+
+def _read_yaml(path: Path, what: str) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise CalibrationInputError(f"{what}: cannot read {path}: {exc.strerror or exc}") from exc
+    except yaml.YAMLError as exc:
+        raise CalibrationInputError(f"{what}: {path} is not valid YAML: {exc}") from exc
+
+
+def cmd_export_ros(calib_file: str | Path, out_dir: str | Path, *, camera_name: str = "jhu_daVinci",
+                   json_out: bool = False) -> dict[str, Any]:
+    """``safear calibrate export-ros``: ``out_dir/left.yaml`` and ``right.yaml`` in ROS camera_info YAML
+    (``pipeline/geometry/ros_camera_info.py``) from a SafeAR calibration file."""
+    from pipeline.geometry.ros_camera_info import camera_info_yaml
+
+    calib = StereoCalibration.load(calib_file)
+    left, right = camera_info_yaml(calib, camera_name=camera_name)
+    out = Path(out_dir)
+    files = []
+    for name, doc in (("left.yaml", left), ("right.yaml", right)):
+        _write_yaml(out / name, doc)
+        files.append(str(out / name))
+    result = {"command": "export-ros", "calibration_file": str(calib_file), "files": files,
+              "baseline_mm": calib.baseline_m * 1e3}
+    if json_out:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"safear calibrate export-ros: wrote {', '.join(files)} (camera_info YAML, baseline "
+              f"{calib.baseline_m * 1e3:.3f} mm)")
+    return result
+
+
+def cmd_import_ros(left_yaml: str | Path, right_yaml: str | Path, out: str | Path | None = None, *,
+                   json_out: bool = False) -> dict[str, Any]:
+    """``safear calibrate import-ros``: a SafeAR calibration file from two ROS camera_info YAML files; an existing
+    file at ``out`` keeps its hand-hand and hand-eye parts (as ``calibrate camera`` does)."""
+    from pipeline.geometry.ros_camera_info import calibration_from_yaml
+
+    out_path = Path(out) if out is not None else DEFAULT_OUT
+    what = "import-ros"
+    cam = calibration_from_yaml(_read_yaml(Path(left_yaml), what), _read_yaml(Path(right_yaml), what), what=what)
+    cam = replace(cam, source=f"camera_info YAML ({Path(left_yaml).name}, {Path(right_yaml).name})",
+                  measured_at={"camera": now_iso()})
+    calib = with_camera(StereoCalibration.load(out_path) if out_path.is_file() else None, cam)
+    _save(calib, out_path)
+    result = {"command": "import-ros", "calibration_file": str(out_path), "image_size": list(calib.image_size),
+              "baseline_mm": calib.baseline_m * 1e3,
+              "focal_px": {"left": [float(calib.K_left[0, 0]), float(calib.K_left[1, 1])],
+                           "right": [float(calib.K_right[0, 0]), float(calib.K_right[1, 1])]}}
+    if json_out:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"safear calibrate import-ros: wrote {out_path} (baseline {result['baseline_mm']:.3f} mm)")
+    return result
+
+
 def cmd_sim_calibration(
     cfg: SimConfig, out_dir: str | Path, *, views: int = 20, seed: int | None = None, touch_samples: int = 8,
 ) -> Path:
@@ -515,7 +654,7 @@ def cmd_sim_calibration(
             f"sim calibration: --views must be >= 0 and --touch-samples >= 1 (got {views}, {touch_samples})"
         )
     path = export_calibration_dataset(cfg, out_dir, views=views, seed=cfg.seed if seed is None else seed,
-                                      touch_samples=touch_samples)
+                                      touch_samples=touch_samples, progress=True)
     print(f"safear sim calibration: wrote {path} ({views} stereo views, hand-eye and hand-hand touches of "
           f"{touch_samples} averaged readings, truth.json)")
     return path
@@ -526,12 +665,28 @@ def _guard(fn: Callable[[argparse.Namespace], Any]) -> Callable[[argparse.Namesp
     def run(args: argparse.Namespace) -> int:
         try:
             fn(args)
-        except CalibrationError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+        except (CalibrationError, UnitError) as exc:
+            print(f"safear: {exc}", file=sys.stderr)
             return 2
         return 0
 
     return run
+
+
+def _calibration_config(args: argparse.Namespace) -> CameraCalibrationConfig:
+    """``[calibration]`` of ``--config`` (default config.toml), then the command-line overrides."""
+    from pipeline.config import ConfigError, load_config
+
+    try:
+        base = load_config(getattr(args, "config", None)).calibration
+    except ConfigError as exc:
+        raise CalibrationInputError(str(exc)) from exc
+    over = {k: v for k, v in (("min_pairs", args.min_pairs), ("outlier_z", args.outlier_z),
+                              ("bootstrap", args.bootstrap)) if v is not None}
+    try:
+        return CameraCalibrationConfig.model_validate(base.model_dump() | over)
+    except ValueError as exc:
+        raise CalibrationInputError(f"calibrate camera: {exc}") from exc
 
 
 def _sim_config_from_args(args: argparse.Namespace) -> SimConfig:
@@ -572,12 +727,28 @@ def add_calibrate_parsers(
                            help="calibration file to update (default: --out)")
         p.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    p = sub.add_parser("camera", help="mono + stereo calibration from chessboard pairs (E_cam)")
+    d = CameraCalibrationConfig()
+    p = sub.add_parser("camera", help="mono + stereo calibration from chessboard pairs, outlier pairs dropped (E_cam)")
     p.add_argument("--images", type=Path, required=True, help="folder with left_*.png / right_*.png pairs")
     p.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
-    p.add_argument("--square", type=float, default=0.01, help="square side, m (default 0.01)")
+    p.add_argument("--square", type=float, default=0.01,
+                   help="square side in METRES, 0.0002-0.2 (default 0.01; 9.8 mm is 0.0098)")
+    p.add_argument("--report", type=Path, default=None, metavar="DIR",
+                   help="also write per_view_errors.png, coverage.png, residuals.png into DIR (default: none)")
+    p.add_argument("--min-pairs", type=int, default=None,
+                   help=f"rejection keeps at least this many pairs (default [calibration] min_pairs, {d.min_pairs})")
+    p.add_argument("--outlier-z", type=float, default=None,
+                   help=f"robust z above which a pair's stereo excess is an outlier (default [calibration] "
+                        f"outlier_z, {d.outlier_z:g})")
+    p.add_argument("--bootstrap", type=int, default=None,
+                   help=f"bootstrap resamples for the standard deviations, 0 = off (default [calibration] "
+                        f"bootstrap, {d.bootstrap})")
+    p.add_argument("--config", type=Path, default=None,
+                   help="config file whose [calibration] section sets the defaults above (default: config.toml)")
     common(p, update=False)
-    p.set_defaults(func=_guard(lambda a: cmd_camera(a.images, a.board, a.square, a.out, a.json)))
+    p.set_defaults(func=_guard(lambda a: cmd_camera(a.images, a.board, a.square, a.out, a.json,
+                                                    report_dir=a.report, config=_calibration_config(a),
+                                                    progress=True)))
 
     p = sub.add_parser("hand-hand", help="T_psm2_psm1 from >= 40 paired touches (Horn; E_hand_hand)")
     p.add_argument("--points", type=Path, required=True, help="CSV: psm1_x_m,psm1_y_m,psm1_z_m,psm2_x_m,psm2_y_m,psm2_z_m")
@@ -595,7 +766,25 @@ def add_calibrate_parsers(
     p.add_argument("--data", type=Path, required=True, help="data set folder")
     p.add_argument("--out", type=Path, default=None, help="calibration file to write (default DIR/calibration.json)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(func=_guard(lambda a: cmd_all(a.data, a.out, a.json)))
+    p.set_defaults(func=_guard(lambda a: cmd_all(a.data, a.out, a.json, progress=True)))
+
+    p = sub.add_parser("export-ros", help="write left.yaml / right.yaml in ROS camera_info YAML")
+    p.add_argument("--calibration", type=Path, required=True, help="SafeAR calibration file to export")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for left.yaml and right.yaml")
+    p.add_argument("--camera-name", default="jhu_daVinci",
+                   help="camera_name prefix: NAME/left, NAME/right (default jhu_daVinci)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_guard(lambda a: cmd_export_ros(a.calibration, a.out, camera_name=a.camera_name,
+                                                        json_out=a.json)))
+
+    p = sub.add_parser("import-ros", help="a calibration file from ROS camera_info YAML (left.yaml, right.yaml)")
+    p.add_argument("--left", type=Path, required=True, help="left eye's camera_info YAML")
+    p.add_argument("--right", type=Path, required=True, help="right eye's camera_info YAML")
+    p.add_argument("--out", type=Path, default=None,
+                   help="calibration file to write (default ./calibration.json; an existing one keeps its "
+                        "hand-hand and hand-eye parts)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_guard(lambda a: cmd_import_ros(a.left, a.right, a.out, json_out=a.json)))
 
     if sim_subparsers is None:
         sim = subparsers.add_parser("sim", help="simulator data sets")

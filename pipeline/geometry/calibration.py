@@ -78,6 +78,9 @@ class StereoCalibration:
     """ISO-8601 time each part was measured: camera, hand_hand, hand_eye."""
     source: str = ""
     """Where the parameters came from ("simulator truth", "safear calibrate camera", "camera_info", ...)."""
+    report: dict[str, Any] = field(default_factory=dict)
+    """How each part was measured, for people (``report.camera``: per-pair errors, dropped pairs and why,
+    uncertainty; docs/calibration.md); informative, the pipeline does not read it."""
 
     # ------------------------------------------------------------------ rectification
     def rectify(self, size: tuple[int, int] | None = None, *, alpha: float = 0.0) -> RectifiedStereo:
@@ -132,7 +135,7 @@ class StereoCalibration:
             "T_psm2_psm1": self.T_psm2_psm1.tolist(),
             "errors": dict(self.errors),
             "measured_at": dict(self.measured_at),
-        }
+        } | ({"report": self.report} if self.report else {})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "StereoCalibration":
@@ -175,6 +178,7 @@ class StereoCalibration:
             errors={str(k): float(v) for k, v in (data.get("errors") or {}).items()},
             measured_at={str(k): str(v) for k, v in (data.get("measured_at") or {}).items()},
             source=str(data.get("source", "")),
+            report=dict(data["report"]) if isinstance(data.get("report"), dict) else {},
         )
         for name in ("T_rcam_lcam", "T_lcam_ecm", "T_psm2_psm1"):
             if not is_rigid(getattr(out, name), tol=1e-4):

@@ -312,6 +312,7 @@ def export_calibration_dataset(
     hand_eye_tilt_deg: float = 15.0,
     kinematic_noise_mm: float | None = None,
     touch_samples: int = 8,
+    progress: bool = False,
 ) -> Path:
     """Render and write a calibration data set for the simulated endoscope (layout in docs/calibration.md).
 
@@ -330,6 +331,7 @@ def export_calibration_dataset(
             (default ``cfg.kinematic_noise_mm``), independent between readings.
         touch_samples: kinematic readings averaged into each recorded touch (hand-eye and hand-hand), >= 1;
             1 records single readings.
+        progress: show a tqdm bar over the rendered views (on a terminal only).
     Returns:
         ``out_dir`` as a Path.
     """
@@ -356,7 +358,10 @@ def export_calibration_dataset(
     # --- camera calibration views
     poses = sample_board_poses(calib, board, rng, views=views)
     rays_right = pixel_rays(calib.K_right, calib.D_right, calib.image_size) if poses else rays_left
-    for i, T_lcam_board in enumerate(poses):
+    from tqdm import tqdm
+
+    views_bar = tqdm(poses, desc="render views", unit="pair", disable=None if progress else True, leave=False)
+    for i, T_lcam_board in enumerate(views_bar):
         left = render_board(rays_left, T_lcam_board, board, rng, noise_sigma=cfg.noise_sigma)
         right = render_board(rays_right, calib.T_rcam_lcam @ T_lcam_board, board, rng, noise_sigma=cfg.noise_sigma)
         _write_png(out / "camera" / f"left_{i:03d}.png", left)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.geometry.transforms import is_rigid
+from pipeline.geometry.units import WORKSPACE_M, UnitError, check_length_m
 
 PREOP_SUFFIXES = (".stl", ".obj", ".ply", ".glb")
 _KNOWN_KEYS = ("T_lcam_ecm", "T_psm2_psm1", "matrix", "transform", "T")
@@ -36,7 +37,7 @@ def load_matrix_json(path: str | Path, *, name: str = "transform") -> np.ndarray
     Raises:
         OverrideError: unreadable file, invalid JSON, not 4x4 numbers, non-finite values, a last row other than
             (0, 0, 0, 1), a rotation block that is not a proper rotation (tolerance 1e-4), or a translation
-            above 2 m (the file is probably in millimetres).
+            above ``WORKSPACE_M`` (2 m: the file is probably in millimetres).
     """
     p = Path(path)
     try:
@@ -68,10 +69,10 @@ def load_matrix_json(path: str | Path, *, name: str = "transform") -> np.ndarray
     if not is_rigid(T, tol=1e-4):
         det = float(np.linalg.det(T[:3, :3]))
         raise OverrideError(f"{name} file {p}: the 3x3 block is not a rotation (det {det:.4f}, or not orthonormal)")
-    shift = float(np.linalg.norm(T[:3, 3]))
-    if shift > 2.0:
-        raise OverrideError(f"{name} file {p}: translation is {shift:.1f} m; the file must be in metres "
-                            "(is it in millimetres?)")
+    try:  # the shared units rule (pipeline/geometry/units.py)
+        check_length_m(float(np.linalg.norm(T[:3, 3])), name=f"{name} file {p}: translation", hi_m=WORKSPACE_M)
+    except UnitError as exc:
+        raise OverrideError(str(exc)) from exc
     return T
 
 
