@@ -11,7 +11,7 @@ Mounting (server/cli.py)::
     from pipeline.geometry.calibrate_cli import add_calibrate_parsers
     sub = parser.add_subparsers(dest="command", required=True)
     sim_sub = sub.add_parser("sim").add_subparsers(dest="sim_command", required=True)
-    add_calibrate_parsers(sub, sim_sub)   # calibrate {camera,hand-hand,hand-eye,all}; sim calibration
+    add_calibrate_parsers(sub, sim_sub)   # calibrate {camera,hand-hand,hand-eye,all,export-ros,import-ros}; sim calibration
     args = parser.parse_args(argv)
     return args.func(args)           # every parser this adds sets func(args) -> exit code
 
@@ -701,7 +701,7 @@ def add_calibrate_parsers(
     *,
     load_sim_config: Callable[[argparse.Namespace], SimConfig] | None = None,
 ) -> argparse._SubParsersAction:
-    """Mount ``calibrate {camera,hand-hand,hand-eye,all}`` on ``subparsers`` and ``calibration`` on the ``sim``
+    """Mount ``calibrate {camera,hand-hand,hand-eye,all,export-ros,import-ros}`` on ``subparsers`` and ``calibration`` on the ``sim``
     command's subparsers.
 
     Args:
@@ -713,7 +713,7 @@ def add_calibrate_parsers(
     Returns:
         The ``sim`` subparsers (``sim_subparsers`` or the one created).
     Every parser added sets ``func``: ``args.func(args)`` runs the command and returns the exit code (0, or 2
-    with ``error: ...`` on stderr for unusable input).
+    with one ``safear: ...`` line on stderr for unusable input).
     """
     cal = subparsers.add_parser("calibrate", help="camera, hand-hand and hand-eye calibration (docs/calibration.md)")
     sub = cal.add_subparsers(dest="calibrate_command", required=True)

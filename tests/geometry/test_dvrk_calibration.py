@@ -77,7 +77,8 @@ def test_even_and_odd_pairs_agree(detections):
 
 @pytest.mark.xfail(strict=True, reason=(
     "measured: the first 11 pairs (9 with the board, 3 of them out of sync, the two farthest views at 43 and 57 cm) "
-    "do not pin the intrinsics down: fx 1072 vs 1121 px, baseline 4.93 vs 4.38 mm; their bootstrap SD says so"))
+    "leave 6 pairs that do not pin the intrinsics down: fx 1072 vs 1121 px, baseline 4.93 vs 4.38 mm (bootstrap SD "
+    "of the baselines 0.40 / 0.52 mm, and a warning; docs/calibration.md)"))
 def test_first_and_second_half_agree(detections):
     det, _ = detections
     n = len(det.left)
