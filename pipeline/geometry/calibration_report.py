@@ -24,6 +24,26 @@ def _outline(c: np.ndarray, board: Board) -> np.ndarray:
     return np.array([g[0, 0], g[0, -1], g[-1, -1], g[-1, 0], g[0, 0]])
 
 
+def _image_frame(ax, w: int, h: int, title: str) -> None:
+    """An axes showing the (w, h) px image frame, y down as in the image."""
+    from matplotlib.patches import Rectangle
+
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.add_patch(Rectangle((0, 0), w, h, fill=False, color="k", lw=1))
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_report(result: CameraCalibrationResult, out_dir: str | Path, *, board: Board = (9, 6),
                  names: dict[int, str] | None = None) -> list[Path]:
     """Write the three PNGs into ``out_dir`` (created); return their paths.
@@ -65,11 +85,7 @@ def write_report(result: CameraCalibrationResult, out_dir: str | Path, *, board:
     ax.set_title(f"{len(result.views_used)} of {len(pairs)} pairs kept"
                  + (f"; outlier when stereo excess > {thr:.2f} px" if thr is not None else ""), fontsize=9)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    p = out / "per_view_errors.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / "per_view_errors.png"))
 
     # --- corner coverage
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
@@ -83,16 +99,8 @@ def write_report(result: CameraCalibrationResult, out_dir: str | Path, *, board:
             o = _outline(c, board)
             ax.plot(o[:, 0], o[:, 1], "-" if ok else "--", color=colour, lw=0.8)
             ax.plot(c[:, 0], c[:, 1], ".", color=colour, ms=1.5)
-        ax.set_xlim(0, w)
-        ax.set_ylim(h, 0)
-        ax.set_aspect("equal")
-        ax.set_title(f"{('left', 'right')[eye]} image: corners of every pair (red dashed: dropped)", fontsize=9)
-        ax.add_patch(plt.Rectangle((0, 0), w, h, fill=False, color="k", lw=1))
-    fig.tight_layout()
-    p = out / "coverage.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+        _image_frame(ax, w, h, f"{('left', 'right')[eye]} image: corners of every pair (red dashed: dropped)")
+    paths.append(_save(fig, out / "coverage.png"))
 
     # --- residual arrows
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
@@ -106,15 +114,7 @@ def write_report(result: CameraCalibrationResult, out_dir: str | Path, *, board:
         for n, (c, r) in enumerate(zip(corners, res)):
             ax.quiver(c[:, 0], c[:, 1], r[:, 0] * scale, r[:, 1] * scale, angles="xy", scale_units="xy", scale=1,
                       color=cmap(n / max(len(corners) - 1, 1)), width=0.002)
-        ax.set_xlim(0, w)
-        ax.set_ylim(h, 0)
-        ax.set_aspect("equal")
-        ax.set_title(f"{('left', 'right')[eye]}: detected - reprojected, arrows x{scale:.0f} "
-                     f"(longest {longest:.2f} px)", fontsize=9)
-        ax.add_patch(plt.Rectangle((0, 0), w, h, fill=False, color="k", lw=1))
-    fig.tight_layout()
-    p = out / "residuals.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+        _image_frame(ax, w, h, f"{('left', 'right')[eye]}: detected - reprojected, arrows x{scale:.0f} "
+                               f"(longest {longest:.2f} px)")
+    paths.append(_save(fig, out / "residuals.png"))
     return paths

@@ -25,7 +25,7 @@ from typing import Any, Literal, Sequence
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.geometry.calibration import CalibrationError, StereoCalibration
 from pipeline.geometry.transforms import make_T
@@ -206,38 +206,17 @@ class CameraCalibrationConfig(BaseModel):
     """``[calibration]`` in config.toml: outlier rejection and uncertainty of ``safear calibrate camera``."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    min_pairs: int = 10
+    min_pairs: int = Field(10, ge=3)
     """Rejection never leaves fewer stereo pairs than this (nor drops more than half of the pairs found)."""
-    outlier_z: float = 2.5
+    outlier_z: float = Field(2.5, gt=0)
     """A pair is an outlier when its stereo excess (how far its two eyes disagree with the shared stereo geometry)
     is more than this many times the corner noise (the median mono RMS of the kept pairs)."""
-    outlier_floor_px: float = 0.1
+    outlier_floor_px: float = Field(0.1, gt=0)
     """Smallest corner noise used, px: on clean renders (0.03 px) pairs within 0.2 px are all consistent."""
-    bootstrap: int = 20
+    bootstrap: int = Field(20, ge=0)
     """Resamples (with replacement) of the kept pairs for the standard deviations; 0 = solver's only."""
     seed: int = 0
     """Random seed of the bootstrap."""
-
-    @field_validator("min_pairs")
-    @classmethod
-    def _min_pairs(cls, v: int) -> int:
-        if v < 3:
-            raise ValueError("must be >= 3")
-        return v
-
-    @field_validator("outlier_z", "outlier_floor_px")
-    @classmethod
-    def _positive(cls, v: float) -> float:
-        if not v > 0:
-            raise ValueError("must be > 0")
-        return v
-
-    @field_validator("bootstrap")
-    @classmethod
-    def _bootstrap(cls, v: int) -> int:
-        if v < 0:
-            raise ValueError("must be >= 0 (0 = off)")
-        return v
 
 
 @dataclass
@@ -486,6 +465,15 @@ def _likely_cause(p: PairFigures, mono_median_px: float) -> str:
             "eyes' exposures) or corners matched in the wrong order")
 
 
+def _check_square(square_m: float) -> None:
+    """The shared units rule for the square side (``units.SQUARE_RANGE_M``), as a calibration input error."""
+    try:
+        check_length_m(square_m, name="camera calibration: square size", lo_m=SQUARE_RANGE_M[0],
+                       hi_m=SQUARE_RANGE_M[1])
+    except UnitError as exc:
+        raise CalibrationInputError(str(exc)) from exc
+
+
 def calibrate_stereo_corners(
     corners_left: Sequence[np.ndarray | None],
     corners_right: Sequence[np.ndarray | None],
@@ -526,11 +514,7 @@ def calibrate_stereo_corners(
     Raises:
         CalibrationInputError: fewer than ``min_views`` pairs found in both eyes, a bad square size.
     """
-    try:
-        check_length_m(square_m, name="camera calibration: square size", lo_m=SQUARE_RANGE_M[0],
-                       hi_m=SQUARE_RANGE_M[1])
-    except UnitError as exc:
-        raise CalibrationInputError(str(exc)) from exc
+    _check_square(square_m)
     if len(corners_left) != len(corners_right):
         raise CalibrationInputError("camera calibration: left and right corner lists differ in length")
     skipped = dict(skipped or {})
@@ -747,13 +731,7 @@ def calibrate_camera(
             f"camera calibration: {len(left_images)} left images but {len(right_images)} right images; "
             "they must come in pairs"
         )
-    if not np.isfinite(square_m) or square_m <= 0:
-        raise CalibrationInputError(f"camera calibration: square size {square_m} m must be positive")
-    try:
-        check_length_m(square_m, name="camera calibration: square size", lo_m=SQUARE_RANGE_M[0],
-                       hi_m=SQUARE_RANGE_M[1])
-    except UnitError as exc:
-        raise CalibrationInputError(str(exc)) from exc
+    _check_square(square_m)
     if len(board) != 2 or min(board) < 3:
         raise CalibrationInputError(f"camera calibration: board {board} must have at least 3x3 inner corners")
     if len(left_images) < min_views:
