@@ -725,7 +725,7 @@ def add_calibrate_parsers(
         if update:
             p.add_argument("--calibration", type=Path, default=None,
                            help="calibration file to update (default: --out)")
-        p.add_argument("--json", action="store_true", help="print the result as JSON")
+        p.add_argument("--json", action="store_true", help="print the result as JSON (default: off, a few lines of text)")
 
     d = CameraCalibrationConfig()
     p = sub.add_parser("camera", help="mono + stereo calibration from chessboard pairs, outlier pairs dropped (E_cam)")
@@ -744,7 +744,7 @@ def add_calibrate_parsers(
                    help=f"bootstrap resamples for the standard deviations, 0 = off (default [calibration] "
                         f"bootstrap, {d.bootstrap})")
     p.add_argument("--config", type=Path, default=None,
-                   help="config file whose [calibration] section sets the defaults above (default: config.toml)")
+                   help="config file whose [calibration] section sets the defaults above (default: the repository's config.toml)")
     common(p, update=False)
     p.set_defaults(func=_guard(lambda a: cmd_camera(a.images, a.board, a.square, a.out, a.json,
                                                     report_dir=a.report, config=_calibration_config(a),
@@ -765,7 +765,7 @@ def add_calibrate_parsers(
     p = sub.add_parser("all", help="camera, hand-hand and hand-eye on a data set (safear sim calibration layout)")
     p.add_argument("--data", type=Path, required=True, help="data set folder")
     p.add_argument("--out", type=Path, default=None, help="calibration file to write (default DIR/calibration.json)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--json", action="store_true", help="print the result as JSON (default: off, a few lines of text)")
     p.set_defaults(func=_guard(lambda a: cmd_all(a.data, a.out, a.json, progress=True)))
 
     p = sub.add_parser("export-ros", help="write left.yaml / right.yaml in ROS camera_info YAML")
@@ -773,7 +773,7 @@ def add_calibrate_parsers(
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for left.yaml and right.yaml")
     p.add_argument("--camera-name", default="jhu_daVinci",
                    help="camera_name prefix: NAME/left, NAME/right (default jhu_daVinci)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--json", action="store_true", help="print the result as JSON (default: off, a few lines of text)")
     p.set_defaults(func=_guard(lambda a: cmd_export_ros(a.calibration, a.out, camera_name=a.camera_name,
                                                         json_out=a.json)))
 
@@ -783,7 +783,7 @@ def add_calibrate_parsers(
     p.add_argument("--out", type=Path, default=None,
                    help="calibration file to write (default ./calibration.json; an existing one keeps its "
                         "hand-hand and hand-eye parts)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--json", action="store_true", help="print the result as JSON (default: off, a few lines of text)")
     p.set_defaults(func=_guard(lambda a: cmd_import_ros(a.left, a.right, a.out, json_out=a.json)))
 
     if sim_subparsers is None:
@@ -795,7 +795,7 @@ def add_calibrate_parsers(
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the sim config's)")
     p.add_argument("--touch-samples", type=int, default=8,
                    help="kinematic readings averaged into each recorded touch while the tip is held (default 8; 1 = single readings)")
-    p.add_argument("--config", type=Path, default=None, help="config file whose [sim] section describes the scene")
+    p.add_argument("--config", type=Path, default=None, help="config file whose [sim] section describes the scene (default: the repository's config.toml)")
     loader = load_sim_config or _sim_config_from_args
     p.set_defaults(func=_guard(lambda a: cmd_sim_calibration(loader(a), a.out, views=a.views, seed=a.seed,
                                                              touch_samples=a.touch_samples)))
