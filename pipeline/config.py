@@ -38,7 +38,26 @@ class ServerConfig(BaseModel):
     stale_ms: float = 200.0
     """The page shows NO DATA when the newest frame is older than this."""
     token: str = ""
-    """Bearer token for state-changing endpoints; generated at start when empty and host is exposed."""
+    """Operator token (every action); generated at start when empty and host is exposed (docs/console.md,
+    "Access model")."""
+    viewer_token: str = ""
+    """Viewer token (pages, video, telemetry, 3D scene; no study data, no actions); exposed bind only;
+    generated at start when empty and host is exposed."""
+    coordinator_token: str = ""
+    """Study coordinator token (what a viewer sees, plus study data, SUS and remote logging); generated at
+    start when empty and host is exposed."""
+    session_ttl_s: float = 43200.0
+    """Lifetime of a login session cookie, s (12 h: one operating day)."""
+    ssl_certfile: str = ""
+    """TLS certificate (PEM) for uvicorn; with ``ssl_keyfile`` the console serves HTTPS/WSS."""
+    ssl_keyfile: str = ""
+    """TLS private key (PEM) matching ``ssl_certfile``."""
+    max_connections: int = 200
+    """Open connections in total (uvicorn ``limit_concurrency``; more answer 503)."""
+    max_connections_per_client: int = 48
+    """Open TCP connections from one client address; more are closed at once."""
+    max_ws_per_client: int = 16
+    """Open WebSockets (video, telemetry, 3D) from one client address; more are refused (429) before accept."""
     source_process: bool = True
     """``safear serve`` and ``safear run`` render the simulator in a process of its own
     (``pipeline/sources/process.py``), so that its rendering does not compete with the pipeline for the GIL

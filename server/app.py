@@ -5,7 +5,9 @@
 
 One public port serves everything (docs/console.md):
 - ``/`` operator console, ``/surgeon`` surgeon view, ``/assets/<hash>/...`` their scripts and styles;
-- ``/api/...`` REST (state-changing endpoints guarded by ``server.auth``);
+- ``/api/...`` REST; ``/login`` the login page (``/api/login`` exchanges a token for a session cookie);
+- every request passes ``server.access.AccessMiddleware`` first (Origin/Host, credential by role, JSON-only
+  actions, body caps, WebSockets per client; docs/console.md "Access model");
 - ``/ws/video`` JPEG frames (binary header + JPEG, credit-based flow control: a slow client gets the newest
   frame, never a backlog), ``/ws/telemetry`` JSON at frame rate;
 - ``/viser/`` the loopback viser server (HTTP and WebSocket, its ``viser-v...`` subprotocol forwarded).
@@ -17,6 +19,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -32,7 +35,9 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from pipeline.config import SafeARConfig
 from server import build_web
-from server.auth import AuthPolicy, make_policy, require_token
+from server import limits
+from server.access import AccessMiddleware, login_router
+from server.auth import AuthPolicy, make_policy, redact_secrets, require_token
 from server.engine import STREAMS, FramePacket, LoopStopped, PerceptionLoop, pack_frame
 from server.sessions import SessionError, SessionSink
 
@@ -85,10 +90,9 @@ def _dumps(obj: Any) -> str:
 
 
 def _config_snapshot(cfg: SafeARConfig) -> dict:
-    snap = cfg.model_dump(mode="json")
-    if snap.get("server", {}).get("token"):
-        snap["server"]["token"] = "<redacted>"
-    return snap
+    """The configuration a session records, every secret redacted by one rule (``server.auth.redact_secrets``:
+    tokens, passwords, the password in ``study.database_url``)."""
+    return redact_secrets(cfg.model_dump(mode="json"))
 
 
 def _engine_brief(loop: PerceptionLoop) -> dict[str, Any]:
@@ -96,7 +100,20 @@ def _engine_brief(loop: PerceptionLoop) -> dict[str, Any]:
     return {
         "state": st["state"], "source": st["source"], "fps": st["fps"], "dropped": st["dropped"],
         "errors": sum(st["errors"].values()), "last_error": st["last_error"],
+        "source_state": st.get("source_state"),
     }
+
+
+async def _send(ws: WebSocket, data: bytes | str) -> None:
+    """Send one message; a client that has read nothing for ``limits.WS_SEND_TIMEOUT_S`` (its buffers full)
+    is dropped rather than holding the stream (raises ``ConnectionError``)."""
+    try:
+        if isinstance(data, bytes):
+            await asyncio.wait_for(ws.send_bytes(data), limits.WS_SEND_TIMEOUT_S)
+        else:
+            await asyncio.wait_for(ws.send_text(data), limits.WS_SEND_TIMEOUT_S)
+    except asyncio.TimeoutError:
+        raise ConnectionError("client reads nothing: send timed out") from None
 
 
 class _Credit:
@@ -175,6 +192,9 @@ def create_app(
     app.state.closing = asyncio.Event()
     app.state.clients = {"video": 0, "telemetry": 0, "viser": 0}
     guard = [Depends(require_token)]
+    # Outermost: nothing is routed, and no body read, before the access rule has passed (server/access.py).
+    app.add_middleware(AccessMiddleware, policy=policy, max_ws_per_client=cfg.server.max_ws_per_client)
+    app.include_router(login_router(policy))
 
     # ------------------------------------------------------------------ errors: clear messages, 4xx
     @app.exception_handler(RequestValidationError)
@@ -211,6 +231,10 @@ def create_app(
     async def operator_page() -> FileResponse:
         return _page("index.html")
 
+    @app.get("/login", include_in_schema=False)
+    async def login_page() -> FileResponse:
+        return _page("login.html")
+
     @app.get("/surgeon", include_in_schema=False)
     async def surgeon_page() -> FileResponse:
         return _page("surgeon.html")
@@ -240,6 +264,7 @@ def create_app(
                 "warn_mm": ov.warn_m * 1e3, "danger_mm": ov.danger_m * 1e3,
             },
             "auth_required": policy.required,
+            "login_required": policy.exposed,
             "viser": viser_port is not None,
             "build": build.hash,
             "streams": list(STREAMS),
@@ -342,10 +367,14 @@ def create_app(
         closed = asyncio.Event()
 
         async def receive() -> None:
+            gate = limits.RateGate()
             try:
                 while True:
                     msg = await ws.receive()
                     if msg["type"] == "websocket.disconnect":
+                        break
+                    if not gate.hit(time.monotonic()):
+                        await ws.close(code=1008, reason="too many messages")
                         break
                     text = msg.get("text")
                     if text and '"ack"' in text:
@@ -372,7 +401,7 @@ def create_app(
                     jpeg = packet.jpeg(stream) if packet.has_jpeg(stream) else await asyncio.to_thread(_safe_jpeg, packet, stream)
                     if jpeg is None:
                         continue
-                    await ws.send_bytes(pack_frame(stream, packet, jpeg, send_wall_s=time.time()))
+                    await _send(ws, pack_frame(stream, packet, jpeg, send_wall_s=time.time()))
                     if use_ack:
                         credit.take()
                 last = packet.seq
@@ -394,9 +423,12 @@ def create_app(
         closed = asyncio.Event()
 
         async def receive() -> None:
+            gate = limits.RateGate()
             try:
                 while (await ws.receive())["type"] != "websocket.disconnect":
-                    pass
+                    if not gate.hit(time.monotonic()):
+                        await ws.close(code=1008, reason="too many messages")
+                        break
             except Exception:
                 pass
             finally:
@@ -405,7 +437,7 @@ def create_app(
         receiver = asyncio.create_task(receive())
         try:
             last = 0
-            await ws.send_text(_dumps(_hello(loop)))
+            await _send(ws, _dumps(_hello(loop)))
             while not closed.is_set() and not app.state.closing.is_set():
                 packet = await sub.next(after_seq=last, timeout=HEARTBEAT_S)
                 if closed.is_set():
@@ -415,7 +447,7 @@ def create_app(
                     last = packet.seq
                 else:
                     text = _dumps(_heartbeat(loop))
-                await ws.send_text(text)
+                await _send(ws, text)
         except (WebSocketDisconnect, RuntimeError, ConnectionError):
             pass
         except Exception:
@@ -476,9 +508,12 @@ def create_app(
         app.state.clients["viser"] += 1
 
         async def client_to_upstream() -> None:
+            gate = limits.RateGate()
             while True:
                 msg = await ws.receive()
                 if msg["type"] == "websocket.disconnect":
+                    return
+                if not gate.hit(time.monotonic()):
                     return
                 if msg.get("bytes") is not None:
                     await upstream.send(msg["bytes"])
@@ -487,10 +522,7 @@ def create_app(
 
         async def upstream_to_client() -> None:
             async for msg in upstream:
-                if isinstance(msg, bytes):
-                    await ws.send_bytes(msg)
-                else:
-                    await ws.send_text(msg)
+                await _send(ws, msg)
 
         tasks = [asyncio.create_task(client_to_upstream()), asyncio.create_task(upstream_to_client())]
         try:
@@ -580,11 +612,16 @@ def serve(
     sink: SessionSink | None = None,
     routers: tuple[APIRouter, ...] | list[APIRouter] = (),
     matrix_overrides: dict[str, Any] | None = None,
+    ssl_certfile: str | Path | None = None,
+    ssl_keyfile: str | Path | None = None,
 ) -> None:
     """``safear serve``: the perception loop, viser on loopback and uvicorn on ``host:port``, until Ctrl-C.
 
     ``matrix_overrides`` (``--hand-eye`` / ``--hand-hand``: {"T_lcam_ecm": 4x4, "T_psm2_psm1": 4x4}) apply to
-    every source's pipeline; ``[igtl] enabled = true`` also starts the OpenIGTLink server (server/igtl.py)."""
+    every source's pipeline; ``[igtl] enabled = true`` also starts the OpenIGTLink server (server/igtl.py).
+    ``ssl_certfile`` / ``ssl_keyfile`` (default ``[server] ssl_certfile`` / ``ssl_keyfile``): serve HTTPS and
+    WSS; an exposed console without them prints a warning. uvicorn runs with the limits of
+    ``server.limits.uvicorn_limits``."""
     import functools
 
     import uvicorn
@@ -597,7 +634,12 @@ def serve(
     host = host or cfg.server.host
     port = port or cfg.server.port
     build = build_web.ensure_built()
-    policy = make_policy(cfg, host)
+    certfile = str(ssl_certfile or cfg.server.ssl_certfile or "") or None
+    keyfile = str(ssl_keyfile or cfg.server.ssl_keyfile or "") or None
+    if bool(certfile) != bool(keyfile):
+        raise ValueError("TLS needs both a certificate and its key (--ssl-certfile and --ssl-keyfile)")
+    tls = certfile is not None
+    policy = make_policy(cfg, host, tls=tls)
     viser_server = viser.ViserServer(host="127.0.0.1", port=cfg.server.viser_port, label="SafeAR", verbose=False)
     pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides) if matrix_overrides else None
     loop = PerceptionLoop(cfg, source, pipeline_factory=pipeline_factory)
@@ -608,18 +650,29 @@ def serve(
         loop.add_observer(scene.observe, name="scene3d")
         app = create_app(cfg, loop, sink=sink, routers=routers, auth=policy, viser_port=viser_server.get_port())
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-        print(f"SafeAR console   http://{shown}:{port}/   (surgeon view: http://{shown}:{port}/surgeon)")
+        scheme = "https" if tls else "http"
+        print(f"SafeAR console   {scheme}://{shown}:{port}/   (surgeon view: {scheme}://{shown}:{port}/surgeon)")
         print(f"  source {source!r}; pages {build.assets_url}; 3D scene on 127.0.0.1:{viser_server.get_port()} via /viser/")
         if igtl is not None:
             print(f"  OpenIGTLink (3D Slicer) on {igtl.host}:{igtl.port}")
-        if policy.required:
-            how = "generated for this run" if policy.generated else "from [server] token"
-            print(f"  state-changing actions need a bearer token ({how}): {policy.token}")
-            print(f"  open http://{shown}:{port}/?token={policy.token} to use it from the page")
+        if policy.exposed:
+            print(f"  exposed on {host}: viewing needs a credential too; log in at {scheme}://{shown}:{port}/login")
+            for label, tok, configured in (("operator", policy.token, cfg.server.token),
+                                           ("coordinator", policy.coordinator_token, cfg.server.coordinator_token),
+                                           ("viewer", policy.viewer_token, cfg.server.viewer_token)):
+                how = "from [server]" if configured else "generated for this run"
+                print(f"  {label} bearer token ({how}): {tok}")
+            print(f"  or open {scheme}://{shown}:{port}/login#token=<token> to log in with one")
+            if not tls:
+                print("  WARNING: exposed without TLS: tokens, session cookies, video and study data cross the network "
+                      "in clear text; use --ssl-certfile/--ssl-keyfile or --self-signed DIR", file=sys.stderr)
+        elif policy.required:
+            print(f"  state-changing actions need a bearer token (from [server] token): {policy.token}")
         loop.start()
         uvicorn.run(
             app, host=host, port=port, log_level="warning", ws_per_message_deflate=False,
-            timeout_graceful_shutdown=3,
+            timeout_graceful_shutdown=3, ssl_certfile=certfile, ssl_keyfile=keyfile,
+            **limits.uvicorn_limits(cfg),
         )
     finally:
         if loop.sessions.active is not None:

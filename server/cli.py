@@ -58,10 +58,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # coordinator (/study.html) and SUS (/sus.html) pages get their API (/api/study/*).
     from server.study.api import attach_to_console
 
+    certfile, keyfile = args.ssl_certfile, args.ssl_keyfile
+    if args.self_signed is not None and not certfile:
+        from server.tls import ensure_self_signed
+
+        certfile, keyfile = ensure_self_signed(args.self_signed, hosts=[args.host or cfg.server.host])
+        print(f"TLS: self-signed certificate {certfile} (trust it once in each viewing browser)")
     study = attach_to_console(cfg)
     try:
         serve(cfg, source=args.source, host=args.host, port=args.port,
-              matrix_overrides=_matrix_overrides(args) or None, sink=study.recorder, routers=[study.router])
+              matrix_overrides=_matrix_overrides(args) or None, sink=study.recorder, routers=[study.router],
+              ssl_certfile=certfile, ssl_keyfile=keyfile)
     finally:
         study.close()
     return 0
@@ -112,6 +119,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
     p.add_argument("--host", default=None, help="bind address (default from config: 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default from config: 8000)")
+    p.add_argument("--ssl-certfile", type=Path, default=None,
+                   help="TLS certificate, PEM: serve HTTPS/WSS (default from config [server] ssl_certfile: none)")
+    p.add_argument("--ssl-keyfile", type=Path, default=None,
+                   help="TLS private key, PEM (default from config [server] ssl_keyfile: none)")
+    p.add_argument("--self-signed", type=Path, default=None, metavar="DIR",
+                   help="serve HTTPS with a self-signed lab certificate kept in DIR (made on first use; "
+                        "default: none)")
     _add_source_overrides(p)
     p.set_defaults(func=cmd_serve)
 

@@ -392,16 +392,25 @@ def resolve_feed_mode(mode: FeedMode, source: Any) -> Literal["latest", "demand"
 class _FrameFeed:
     """Pulls frames from one source on a reader thread into a one-frame slot."""
 
-    def __init__(self, source: Any, *, running: threading.Event, name: str, mode: Literal["latest", "demand"]) -> None:
+    def __init__(self, source: Any, *, running: threading.Event, name: str, mode: Literal["latest", "demand"],
+                 iterator: Iterator[StereoFrame] | None = None, first: tuple[StereoFrame, float] | None = None) -> None:
         self.source = source
+        self._iterator = iterator
+        """The source's iterator when a probe (``_probe_source``) has already started it."""
         self.mode = mode
         self._running = running
         self._cv = threading.Condition()
-        self._item: tuple[StereoFrame, float] | None = None
+        self._item: tuple[StereoFrame, float] | None = first
         self._stop = False
         self.ended = False
+        self.ended_after_error = False
+        """The source ended right after a failing read (a crashed child process): a failure, not an end."""
+        self.opened_mono = time.monotonic()
+        self.last_read_mono: float | None = time.monotonic() if first is not None else None
+        self.no_image_since: float | None = None
+        """Monotonic time since which every frame read had no images (None: the last one had one)."""
         self.failed: str | None = None
-        self.read = 0
+        self.read = 1 if first is not None else 0
         self.dropped = 0
         self.errors = 0
         self.last_error: str | None = None
@@ -415,8 +424,10 @@ class _FrameFeed:
 
     def _run(self) -> None:
         consecutive = 0
+        if self._item is not None:
+            self._note(self._item[0])
         try:
-            it: Iterator[StereoFrame] = iter(self.source)
+            it: Iterator[StereoFrame] = self._iterator if self._iterator is not None else iter(self.source)
         except Exception as exc:
             self._fail(f"source cannot be iterated: {type(exc).__name__}: {exc}")
             return
@@ -440,6 +451,7 @@ class _FrameFeed:
             except StopIteration:
                 with self._cv:
                     self.ended = True
+                    self.ended_after_error = consecutive > 0
                     self._cv.notify_all()
                 return
             except Exception as exc:
@@ -452,6 +464,7 @@ class _FrameFeed:
                 time.sleep(min(0.5, 0.01 * consecutive))
                 continue
             consecutive = 0
+            self._note(frame)
             read_wall = time.time()
             self.fetch_s += 0.2 * ((time.monotonic() - t_fetch) - self.fetch_s)
             with self._cv:
@@ -462,6 +475,15 @@ class _FrameFeed:
                 self._item = (frame, read_wall)
                 self.read += 1
                 self._cv.notify_all()
+
+    def _note(self, frame: StereoFrame) -> None:
+        now = time.monotonic()
+        self.last_read_mono = now
+        if getattr(frame, "left", None) is None and getattr(frame, "right", None) is None:
+            if self.no_image_since is None:
+                self.no_image_since = now
+        else:
+            self.no_image_since = None
 
     def _fail(self, message: str) -> None:
         with self._cv:
@@ -522,6 +544,55 @@ LIVE_SIM_SCALE = 1.0 / 3.0
 ``sim:SCALE`` picks another scale (``sim:1`` is the native 1920x1080)."""
 
 
+MIN_SIM_SCALE = 0.05
+MAX_SIM_SCALE = 2.0
+"""``sim:SCALE`` bounds: 96x54 .. 3840x2160 (beyond, a render cannot fit the frame budget or memory)."""
+
+PROBE_TIMEOUT_S = 30.0
+"""A source being switched to must deliver its first frame within this (else the switch fails, 4xx)."""
+STALL_S = 2.0
+"""A running source that has delivered nothing for this long (and ten frame periods) is reported stalled."""
+NO_IMAGE_S = 1.0
+"""A source whose every frame for this long carried no images is reported as delivering no data."""
+
+
+class SourceOpenError(RuntimeError):
+    """A source opened but cannot deliver: its first read failed, it has no frames, or it is not connected."""
+
+
+def _probe_source(source: Any, spec: str, *, require_connected: bool,
+                  timeout_s: float = PROBE_TIMEOUT_S) -> tuple[Iterator[StereoFrame], tuple[StereoFrame, float]]:
+    """Start ``source`` and read its first frame before it replaces the running one (``_prepare``' thread):
+    (its iterator, (first frame, read wall time)). Raises ``SourceOpenError`` with the reason when the read
+    fails, the source has no frames, does not answer within ``timeout_s``, or (``require_connected``) a live
+    source reports it is not connected (``connected`` False: nothing listens at its URL)."""
+    box: dict[str, Any] = {}
+    done = threading.Event()
+
+    def read() -> None:
+        try:
+            it = iter(source)
+            box["it"] = it
+            box["frame"] = next(it)
+            box["wall"] = time.time()
+        except StopIteration:
+            box["error"] = "the source has no frames"
+        except Exception as exc:  # the source's own failure: its message is the reason
+            box["error"] = f"{type(exc).__name__}: {exc}"
+        finally:
+            done.set()
+
+    threading.Thread(target=read, name="safear-probe-source", daemon=True).start()
+    if not done.wait(timeout_s):
+        raise SourceOpenError(f"no frame within {timeout_s:.0f} s")
+    if "error" in box:
+        raise SourceOpenError(box["error"])
+    if require_connected and getattr(source, "connected", True) is False:
+        url = getattr(source, "url", spec)
+        raise SourceOpenError(f"not connected to {url}: nothing answers there (is rosbridge running?)")
+    return box["it"], (box["frame"], box["wall"])
+
+
 def _default_source_factory(spec: str, cfg: SafeARConfig) -> Any:
     from pipeline.sources import open_source_process
 
@@ -531,6 +602,9 @@ def _default_source_factory(spec: str, cfg: SafeARConfig) -> Any:
             scale = float(arg) if arg else LIVE_SIM_SCALE
         except ValueError:
             raise ValueError(f"sim source: scale must be a number, got {arg!r} (sim or sim:SCALE)") from None
+        if not (math.isfinite(scale) and MIN_SIM_SCALE <= scale <= MAX_SIM_SCALE):
+            raise ValueError(f"sim source: scale {arg} is out of range: {MIN_SIM_SCALE:g}..{MAX_SIM_SCALE:g} of the "
+                             "native size (sim:1 = 1920x1080)")
         return open_source_process("sim", cfg, prefetch=False, realtime=True, scale=scale)
     # Live: the feed asks for each frame just in time (a prefetched frame would only age in the pipe).
     return open_source_process(spec, cfg, prefetch=False, realtime=True)
@@ -610,7 +684,7 @@ class PerceptionLoop:
         self._running = threading.Event()  # set unless paused
         self._running.set()
         self._cv = threading.Condition()
-        self._ready: deque[tuple[str, Any, Any, concurrent.futures.Future]] = deque()
+        self._ready: deque[tuple[str, Any, Any, concurrent.futures.Future, Any]] = deque()
         """Sources opened (with their pipelines) by ``_prepare`` threads, for the perception thread to adopt."""
         self._opening: dict[concurrent.futures.Future, str] = {}
         self._stop = False
@@ -653,7 +727,7 @@ class PerceptionLoop:
         self._state = "stopped"
         with self._cv:
             ready, self._ready = list(self._ready), deque()
-        for _, source, _, fut in ready:
+        for _, source, _, fut, _ in ready:
             _close_source(source)
             if not fut.done():
                 fut.set_exception(LoopStopped("perception loop stopped"))
@@ -735,9 +809,15 @@ class PerceptionLoop:
 
     def _prepare(self, spec: str, fut: concurrent.futures.Future) -> None:
         source = None
+        initial = self._context is None and self._feed is None
         try:
             source = self._source_factory(spec, self.cfg)
             pipe = self._pipeline_factory(self.cfg, source)
+            # The first frame is read here, while the current source keeps running: a source that opens but
+            # cannot deliver (a crashing renderer, a URL where nothing listens) fails the switch, 4xx, instead
+            # of replacing a working source. At start-up a live source that is not connected yet is kept
+            # (state "connecting"): the bridge may come up after the console.
+            probe = _probe_source(source, spec, require_connected=not initial)
         except Exception as exc:
             if source is not None:
                 _close_source(source)
@@ -755,7 +835,7 @@ class PerceptionLoop:
                 _close_source(source)
                 fut.set_exception(LoopStopped("perception loop stopped"))
                 return
-            self._ready.append((spec, source, pipe, fut))
+            self._ready.append((spec, source, pipe, fut, probe))
             self._cv.notify_all()
 
     @property
@@ -822,7 +902,11 @@ class PerceptionLoop:
                 if feed.failed and self._state != "error":
                     self._record_error("source", feed.failed)
                     self._state = "error"
-                elif feed.ended and self._state != "ended":
+                elif feed.ended and feed.ended_after_error and self._state != "error":
+                    self._record_error("source", f"the source failed and ended: {feed.last_error}")
+                    self._state = "error"
+                    self.sessions.log_event("source_failed", {"spec": self._spec, "error": feed.last_error})
+                elif feed.ended and not feed.ended_after_error and self._state != "ended":
                     self._state = "ended"
                     self.sessions.log_event("source_ended", {"spec": self._spec})
                 continue
@@ -832,7 +916,7 @@ class PerceptionLoop:
             self._process(*item)
             feed.processed(time.monotonic() - t0)
 
-    def _adopt(self, spec: str, source: Any, pipe: Any, fut: concurrent.futures.Future) -> None:
+    def _adopt(self, spec: str, source: Any, pipe: Any, fut: concurrent.futures.Future, probe: Any = None) -> None:
         """Switch to a source opened by ``_prepare`` (perception thread, between frames)."""
         old = self._feed
         if old is not None:
@@ -841,8 +925,10 @@ class PerceptionLoop:
             old.stop()
         self._clock.reset()
         self._source, self._pipe, self._spec = source, pipe, spec
+        iterator, first = probe if probe is not None else (None, None)
         self._feed = _FrameFeed(
-            source, running=self._running, name=spec.partition(":")[0], mode=resolve_feed_mode(self.feed_mode, source)
+            source, running=self._running, name=spec.partition(":")[0], mode=resolve_feed_mode(self.feed_mode, source),
+            iterator=iterator, first=first,
         )
         self._state = "running" if self._running.is_set() else "paused"
         self._context = _context_for(spec, source, pipe, self.cfg)
@@ -911,6 +997,49 @@ class PerceptionLoop:
         log.warning("%s: %s", kind, message)
 
     # ------------------------------------------------------------------ status
+    def source_state(self) -> dict[str, Any]:
+        """What is true of the source the console is on, now: ``{"state", "reason", "spec"}``, ``state`` one of
+        ``connecting`` (opened, nothing delivered yet, or a live source not connected), ``running``,
+        ``no_data`` (frames come without images), ``stalled`` (nothing for ``STALL_S``), ``failed`` (with the
+        source's own reason), ``ended`` (a recording's last frame was read); ``reason`` says why (None when
+        running). The loop's ``last_error`` is history; this is the present."""
+        feed, spec = self._feed, self._spec
+        now = time.monotonic()
+        if feed is None:
+            if self._opening:
+                return {"state": "connecting", "reason": f"opening {', '.join(self._opening.values())}", "spec": None}
+            if self._state == "error":
+                return {"state": "failed", "reason": self._counters.last_error, "spec": None}
+            return {"state": "connecting", "reason": "no source opened yet", "spec": None}
+        if feed.failed:
+            return {"state": "failed", "reason": feed.failed, "spec": spec}
+        if feed.ended:
+            if feed.ended_after_error:
+                return {"state": "failed", "reason": f"the source failed and ended: {feed.last_error}", "spec": spec}
+            return {"state": "ended", "reason": f"the source has no more frames ({feed.read} read)", "spec": spec}
+        connected = getattr(self._source, "connected", None)
+        url = getattr(self._source, "url", spec)
+        if connected is False:
+            return {"state": "connecting", "reason": f"not connected to {url} (retrying; "
+                    f"{getattr(self._source, 'connects', 0)} connections so far)", "spec": spec}
+        if feed.last_read_mono is None:
+            waited = now - feed.opened_mono
+            why = f"; last error: {feed.last_error}" if feed.last_error else ""
+            return {"state": "connecting", "reason": f"waiting for the first frame ({waited:.1f} s){why}", "spec": spec}
+        if self.paused:
+            return {"state": "running", "reason": "paused (the source is not read)", "spec": spec}
+        fps = _finite(getattr(self._source, "fps", None)) or 30.0
+        quiet = now - feed.last_read_mono
+        if quiet > max(STALL_S, 10.0 / max(fps, 0.1)):
+            why = f"; last error: {feed.last_error}" if feed.last_error else ""
+            return {"state": "stalled", "reason": f"no frame for {quiet:.1f} s{why}", "spec": spec}
+        if feed.no_image_since is not None and now - feed.no_image_since >= NO_IMAGE_S:
+            return {"state": "no_data", "reason": f"frames arrive without images for {now - feed.no_image_since:.1f} s"
+                    + (f"; last error: {feed.last_error}" if feed.last_error else ""), "spec": spec}
+        if feed.errors and feed.last_error:
+            return {"state": "running", "reason": f"{feed.errors} frames failed; last: {feed.last_error}", "spec": spec}
+        return {"state": "running", "reason": None, "spec": spec}
+
     def fps(self) -> float:
         now = time.time()
         times = [t for t in list(self._counters.recent) if now - t <= 2.0]
@@ -948,6 +1077,7 @@ class PerceptionLoop:
             "last_error": c.last_error,
             "last_error_ms": _finite(c.last_error_wall_s, 1e3, 1),
             "reregister_requests": c.reregister_requests,
+            "source_state": self.source_state(),
             "latest": None if latest is None else {
                 "seq": latest.seq,
                 "source_seq": latest.source_seq,

@@ -7,8 +7,9 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from console_fakes import BASE_URL, fake_factories
+from console_fakes import BASE_URL, WS_TEST_HOSTS, fake_factories
 from server.app import create_app
+from server.auth import make_policy
 from server.engine import PerceptionLoop
 
 
@@ -31,6 +32,6 @@ def loop(cfg, made):
 
 @pytest.fixture
 def client(cfg, loop, static_dir):
-    app = create_app(cfg, loop, static_dir=static_dir, host="127.0.0.1")
+    app = create_app(cfg, loop, static_dir=static_dir, auth=make_policy(cfg, "127.0.0.1", extra_hosts=WS_TEST_HOSTS))
     with TestClient(app, base_url=BASE_URL) as c:
         yield c

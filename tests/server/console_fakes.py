@@ -27,6 +27,9 @@ from pipeline.types import (
 WORK = (640, 360)
 BASE_URL = "http://127.0.0.1:8000"
 """TestClient base URL: a loopback Host, as the console's auth policy expects when bound to loopback."""
+WS_TEST_HOSTS = frozenset({"testserver"})
+"""Starlette's TestClient sends ``Host: testserver`` on WebSocket handshakes whatever its base URL; apps under
+test accept it beside the loopback names (``AuthPolicy.extra_hosts``)."""
 
 
 class FakeSource:

@@ -18,7 +18,7 @@ from server.auth import AuthPolicy, is_loopback, make_policy, require_token
 from server.engine import PerceptionLoop, unpack_frame
 from server.sessions import NullSink
 
-from console_fakes import BASE_URL
+from console_fakes import BASE_URL, WS_TEST_HOSTS
 
 
 def state(client):
@@ -101,8 +101,8 @@ class TestControls:
     @pytest.mark.parametrize("path,kwargs,needle", [
         ("/api/session/start", {}, "body: missing: this endpoint expects a JSON object"),
         ("/api/session/start", {"content": b'{"subject_id": "S1", "modality": "ar", "round": 1}',
-                                "headers": {"content-type": "text/plain"}}, "body: must be a JSON object"),
-        ("/api/session/start", {"data": {"subject_id": "S1"}}, "body: must be a JSON object"),
+                                "headers": {"content-type": "text/plain"}}, "actions take JSON only"),
+        ("/api/session/start", {"data": {"subject_id": "S1"}}, "actions take JSON only"),
         ("/api/source", {"json": {"spec": 5}}, "spec: Input should be a valid string"),
         ("/api/source", {"json": ["sim"]}, "body: must be a JSON object"),
         ("/api/session/stop", {"json": {"x": 1}}, "x: Extra inputs are not permitted"),
@@ -112,7 +112,9 @@ class TestControls:
     def test_malformed_bodies_on_every_state_change(self, client, loop, path, kwargs, needle):
         before = loop.status()["reregister_requests"], loop.state, loop.source_spec
         r = client.post(path, **kwargs)
-        assert r.status_code == 422 and needle in r.json()["detail"], r.text
+        # Simple (form, text/plain) bodies are refused before parsing (issue 16 item 2): 415.
+        expected = 415 if "JSON only" in needle else 422
+        assert r.status_code == expected and needle in r.json()["detail"], r.text
         assert (loop.status()["reregister_requests"], loop.state, loop.source_spec) == before  # nothing changed
         assert state(client)["session"]["active"] is None
 
@@ -192,10 +194,15 @@ class TestAuth:
         r = exposed.post(path, json=body, headers={"Authorization": "Bearer tok-123"})
         assert r.status_code in (200, 202), r.text
 
-    def test_reads_need_no_token(self, exposed):
-        assert exposed.get("/api/state").status_code == 200
-        assert exposed.get("/").status_code == 200
-        assert exposed.get("/api/config").json()["auth_required"] is True
+    def test_reads_need_a_credential_when_exposed(self, exposed):
+        # Issue 16 item 3: an exposed console shows nothing without a credential (was: reads needed none).
+        assert exposed.get("/api/state").status_code == 401
+        r = exposed.get("/", headers={"Accept": "text/html"}, follow_redirects=False)
+        assert r.status_code == 303 and r.headers["location"].startswith("/login?next=")
+        auth = {"Authorization": "Bearer tok-123"}
+        assert exposed.get("/api/state", headers=auth).status_code == 200
+        assert exposed.get("/", headers=auth).status_code == 200
+        assert exposed.get("/api/config", headers=auth).json()["auth_required"] is True
 
     def test_cross_origin_and_rebinding_refused_on_loopback(self, client):
         r = client.post("/api/pause", headers={"Origin": "http://evil.example"})
@@ -309,7 +316,7 @@ def _console(cfg, source_factory, pipeline_factory, static_dir):
         deadline = time.time() + 5
         while lp.context is None and time.time() < deadline:
             time.sleep(0.01)
-        with TestClient(create_app(cfg, lp, static_dir=static_dir, host="127.0.0.1"), base_url=BASE_URL) as c:
+        with TestClient(create_app(cfg, lp, static_dir=static_dir, auth=make_policy(cfg, "127.0.0.1", extra_hosts=WS_TEST_HOSTS)), base_url=BASE_URL) as c:
             yield c
     finally:
         lp.stop()

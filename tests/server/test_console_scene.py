@@ -112,7 +112,11 @@ def test_scene_waits_for_a_viewer_and_starts_it_from_the_newest_frame(cfg, viser
 
 
 def test_viser_proxy_http_and_websocket(cfg, loop, static_dir, viser_server):
-    app = create_app(cfg, loop, static_dir=static_dir, host="127.0.0.1", viser_port=viser_server.get_port())
+    from console_fakes import WS_TEST_HOSTS
+    from server.auth import make_policy
+
+    app = create_app(cfg, loop, static_dir=static_dir, viser_port=viser_server.get_port(),
+                     auth=make_policy(cfg, "127.0.0.1", extra_hosts=WS_TEST_HOSTS))
     with TestClient(app, base_url=BASE_URL) as c:
         r = c.get("/viser", follow_redirects=False)
         assert r.status_code == 307 and r.headers["location"] == "/viser/"

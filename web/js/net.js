@@ -144,6 +144,10 @@ export async function api(path, body = undefined) {
   } catch (err) {
     data = null;
   }
+  if (res.status === 401 && init.method === "GET" && data && data.detail && /login/.test(data.detail)) {
+    // An exposed console and no (or an expired) login session: log in, then come back here.
+    location.href = `/login?next=${encodeURIComponent(location.pathname + location.search)}`;
+  }
   if (!res.ok) {
     const msg = data && data.detail ? (typeof data.detail === "string" ? data.detail : JSON.stringify(data.detail)) : res.statusText;
     throw new ApiError(res.status, msg);

@@ -73,7 +73,8 @@ function sceneUrl() {
   const mode = new URLSearchParams(location.search).get("scene");
   const other = { "127.0.0.1": "localhost", localhost: "127.0.0.1", "[::1]": "127.0.0.1" }[location.hostname];
   const query = sceneDpr ? `?fixedDpr=${sceneDpr}` : "";
-  if (mode === "same" || !other) return `/viser/${query}`;
+  // A login session cookie belongs to this host name only: with a login the scene must be same-origin.
+  if (mode === "same" || !other || cfg.login_required) return `/viser/${query}`;
   return `${location.protocol}//${other}${location.port ? `:${location.port}` : ""}/viser/${query}`;
 }
 // Without a GPU the browser renders WebGL in software (SwiftShader, llvmpipe). viser then renders each scene
@@ -264,6 +265,9 @@ function renderPanels() {
     put("s-dropped", String(eng.dropped));
     put("s-errors", String(eng.errors));
     put("s-lasterr", eng.last_error || "–");
+    const ss = eng.source_state;
+    put("s-source", ss ? `${ss.state}${ss.reason ? `: ${ss.reason}` : ""}` : "–");
+    $("s-source").className = ss && ss.state !== "running" ? "bad" : "";
   }
   renderCalibration(serverState && "calibration" in serverState ? serverState.calibration : telemetry.calibration);
   if (serverState) {
