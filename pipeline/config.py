@@ -56,6 +56,9 @@ class ServerConfig(BaseModel):
     """Open connections in total (uvicorn ``limit_concurrency``; more answer 503)."""
     max_connections_per_client: int = 48
     """Open TCP connections from one client address; more are closed at once."""
+    connection_rate_per_client: float = 20.0
+    """New TCP connections per second from one client address (bursts of twice that); faster ones are
+    closed at once (a page load opens about 10; a flood of 400 a second would starve every viewer)."""
     max_ws_per_client: int = 16
     """Open WebSockets (video, telemetry, 3D) from one client address; more are refused (429) before accept."""
     source_process: bool = True

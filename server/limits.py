@@ -3,8 +3,8 @@
 - Request bodies: ``body_limit(path)`` bytes per route, checked on ``Content-Length`` before anything is read
   and counted while the body streams in (``server.access.AccessMiddleware``); more answers 413.
 - Connections: ``[server] max_connections`` in total (uvicorn ``limit_concurrency``: more answer 503),
-  ``max_connections_per_client`` TCP connections per client address (more are closed at once, before
-  anything is parsed), ``max_ws_per_client`` WebSockets per client address (more are refused with 429
+  ``max_connections_per_client`` TCP connections open per client address and ``connection_rate_per_client``
+  new ones per second (a bucket of twice that; more are closed at once, before anything is parsed), ``max_ws_per_client`` WebSockets per client address (more are refused with 429
   before the handshake completes).
 - Time: request headers must be complete within ``HEADER_TIMEOUT_S`` of the connection opening or of the
   request's first byte (slow-header connections are closed); an idle keep-alive connection is closed after
@@ -75,12 +75,41 @@ class ClientCounter:
             return sum(self._n.values()) if client is None else self._n.get(client, 0)
 
 
-def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_TIMEOUT_S) -> tuple[type, ClientCounter]:
+class ConnectionRate:
+    """New connections per client address: a token bucket of ``burst`` refilled at ``per_s``; ``allow`` is
+    False once a client opens connections faster (thread-safe; idle clients are forgotten)."""
+
+    def __init__(self, per_s: float, burst: float | None = None) -> None:
+        self.per_s = float(per_s)
+        self.burst = float(burst if burst is not None else 2 * per_s)
+        self._buckets: dict[str, tuple[float, float]] = {}
+        self._lock = threading.Lock()
+        self.refused = 0
+
+    def allow(self, client: str, now: float) -> bool:
+        if self.per_s <= 0:
+            return True
+        with self._lock:
+            tokens, last = self._buckets.get(client, (self.burst, now))
+            tokens = min(self.burst, tokens + (now - last) * self.per_s)
+            if len(self._buckets) > 4096:  # forget clients whose bucket is full again
+                self._buckets = {k: v for k, v in self._buckets.items() if now - v[1] < self.burst / self.per_s}
+            if tokens < 1.0:
+                self._buckets[client] = (tokens, now)
+                self.refused += 1
+                return False
+            self._buckets[client] = (tokens - 1.0, now)
+            return True
+
+
+def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_TIMEOUT_S,
+                          rate_per_client: float = 0.0) -> tuple[type, ClientCounter]:
     """A uvicorn HTTP protocol class (``uvicorn.Config(http=...)``) that closes a connection over the
     per-client cap at once and one whose request headers are not complete ``header_timeout_s`` after the
     connection opened or the request began (uvicorn has no header timeout of its own). Returns the class and
     its counter. Built on uvicorn's httptools protocol (``uvicorn[standard]``), else its h11 one."""
     counter = ClientCounter(per_client)
+    rate = ConnectionRate(rate_per_client)
     try:
         from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol as Base
     except ImportError:  # pragma: no cover - httptools ships with uvicorn[standard]
@@ -93,7 +122,9 @@ def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_T
         def connection_made(self, transport: Any) -> None:  # type: ignore[override]
             super().connection_made(transport)
             ip = self.client[0] if self.client else "?"
-            if not counter.acquire(ip):
+            # Over either cap the connection is dropped before a byte is parsed: a flood of requests costs
+            # the accept only, not the HTTP and application work that would slow every viewer down.
+            if not rate.allow(ip, self.loop.time()) or not counter.acquire(ip):
                 transport.abort()  # connection_lost follows; nothing was read
                 return
             self._safear_ip = ip
@@ -145,7 +176,8 @@ def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_T
 
 def uvicorn_limits(cfg: Any) -> dict[str, Any]:
     """The uvicorn.Config keywords that bound the server (``[server]`` limits)."""
-    http, _ = guarded_http_protocol(per_client=cfg.server.max_connections_per_client)
+    http, _ = guarded_http_protocol(per_client=cfg.server.max_connections_per_client,
+                                    rate_per_client=cfg.server.connection_rate_per_client)
     return {
         "http": http,
         "limit_concurrency": cfg.server.max_connections,

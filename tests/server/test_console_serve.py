@@ -47,15 +47,22 @@ def test_serve_exposed_prints_token_and_stops_on_ctrl_c(tmp_path):
         out = log.read_text()
         token = re.search(r"bearer token \(generated for this run\): (\S+)", out)
         assert token, out
-        state = httpx.get(base + "/api/state", timeout=5).json()
+        auth = {"Authorization": f"Bearer {token.group(1)}"}
+        # Exposed: viewing needs a credential too (issue 16); the printed tokens open the console.
+        assert httpx.get(base + "/api/state", timeout=5).status_code == 401
+        viewer = re.search(r"viewer bearer token \(generated for this run\): (\S+)", out)
+        assert viewer and httpx.get(base + "/api/state", timeout=5,
+                                    headers={"Authorization": f"Bearer {viewer.group(1)}"}).status_code == 200
+        assert "WARNING: exposed without TLS" in out
+        state = httpx.get(base + "/api/state", timeout=5, headers=auth).json()
         assert state["auth_required"] is True
         assert state["engine"]["state"] == "error" and "dataset folder not found" in state["engine"]["last_error"]
         assert httpx.post(base + "/api/pause", timeout=5).status_code == 401
         r = httpx.post(base + "/api/pause", headers={"Authorization": f"Bearer {token.group(1)}"}, timeout=5)
         assert r.status_code == 200 and r.json()["paused"] is True
-        page = httpx.get(base + "/", timeout=5)
+        page = httpx.get(base + "/", timeout=5, headers=auth)
         assert page.status_code == 200 and "/assets/" in page.text
-        assert httpx.get(base + "/viser/", timeout=10).status_code == 200
+        assert httpx.get(base + "/viser/", timeout=10, headers=auth).status_code == 200
     finally:
         proc.send_signal(signal.SIGINT)
         try:

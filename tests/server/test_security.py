@@ -453,3 +453,41 @@ def test_session_snapshot_redacts_the_database_password(secret_cfg, fake_loop, s
         c.post("/api/session/stop", json={}, headers=_bearer(OP))
     text = json.dumps(Keep.snaps[-1])
     assert _leaks(text) == [] and "<redacted>" in text
+
+
+# ---------------------------------------------------------------------------------------------- TLS
+def test_self_signed_certificate_for_a_lab(tmp_path):
+    import ssl
+    import stat
+
+    from cryptography import x509
+
+    from server.tls import ensure_self_signed
+
+    cert, key = ensure_self_signed(tmp_path / "tls", hosts=["10.0.0.5", "safear-lab.local"])
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600
+    ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(cert, key)  # uvicorn loads it the same way
+    sans = x509.load_pem_x509_certificate(cert.read_bytes()).extensions.get_extension_for_class(
+        x509.SubjectAlternativeName).value
+    names = {str(v) for v in sans.get_values_for_type(x509.IPAddress)} | set(sans.get_values_for_type(x509.DNSName))
+    assert {"10.0.0.5", "safear-lab.local", "localhost", "127.0.0.1"} <= names
+    assert ensure_self_signed(tmp_path / "tls") == (cert, key)  # reused, not remade
+    assert cert.read_bytes() == (tmp_path / "tls" / "cert.pem").read_bytes()
+
+
+def test_session_cookie_is_secure_over_tls(cfg, fake_loop, static_dir):
+    policy = make_policy(cfg, "0.0.0.0", tls=True)
+    app = create_app(cfg, fake_loop, static_dir=static_dir, auth=policy)
+    with TestClient(app, base_url=f"https://{EXPOSED_HOST}") as c:
+        r = c.post("/api/login", json={"token": policy.viewer_token})
+        assert r.status_code == 200 and "Secure" in r.headers["set-cookie"]
+
+
+def test_serve_cli_has_tls_options():
+    from server.cli import build_parser
+
+    args = build_parser().parse_args(["serve", "--ssl-certfile", "c.pem", "--ssl-keyfile", "k.pem"])
+    assert str(args.ssl_certfile) == "c.pem" and str(args.ssl_keyfile) == "k.pem" and args.self_signed is None
+    help_text = [a.help for a in build_parser()._subparsers._group_actions[0].choices["serve"]._actions
+                 if a.dest in ("ssl_certfile", "ssl_keyfile", "self_signed")]
+    assert len(help_text) == 3 and all("default" in h for h in help_text)
