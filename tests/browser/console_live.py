@@ -110,7 +110,9 @@ class LiveConsole:
     def state(self) -> dict:
         import httpx
 
-        return httpx.get(f"{self.url}/api/state", timeout=5).json()
+        token = getattr(self.auth, "token", "")  # an exposed console shows nothing without a credential
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.get(f"{self.url}/api/state", timeout=5, headers=headers).json()
 
 
 

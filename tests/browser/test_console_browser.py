@@ -237,9 +237,11 @@ def test_operator_shows_errors_of_the_calibration_in_use(browser, cfg, browser_s
         console.stop()
 
 
-def test_token_flow_when_state_changes_need_a_token(browser, console_cfg, browser_static):
-    """As on an exposed host (--host 0.0.0.0): viewing works without the token; Pause answers 401, the page
-    shows the token card and says why; with the token entered (or given as ?token=...) actions work."""
+def test_login_flow_on_an_exposed_console(browser, console_cfg, browser_static):
+    """As on an exposed host (--host 0.0.0.0): the page sends the browser to /login (issue 16: viewing needs a
+    credential too); a wrong token is refused; the viewer's token shows the console but Pause answers 403;
+    /login#token=<operator token> (what `safear serve` prints) logs in at once and actions work; a request
+    without a credential is still refused."""
     import httpx
     from console_fakes import fake_factories
 
@@ -248,41 +250,38 @@ def test_token_flow_when_state_changes_need_a_token(browser, console_cfg, browse
     src_f, pipe_f, _ = fake_factories()
     console = LiveConsole(console_cfg, port=free_port(), static_dir=browser_static, source_factory=src_f,
                           pipeline_factory=pipe_f, viser_on=False,
-                          auth=AuthPolicy(token="tok-e2e-123", loopback=False)).start()
+                          auth=AuthPolicy(token="tok-e2e-123", loopback=False, viewer_token="tok-e2e-viewer")).start()
     page = browser.new_page(viewport={"width": 1600, "height": 1000})
     try:
         page.goto(console.url + "/")
-        wait_js(page, "window.safearStats && window.safearStats.video.sides.left && window.safearStats.video.sides.left.frames > 3")
-        assert page.locator("#card-token").is_visible()  # /api/config said auth_required
-        page.click("#btn-pause")
-        page.wait_for_function("document.getElementById('toast').textContent.includes('Bearer')", timeout=5000)
-        assert console.state()["engine"]["state"] == "running"
+        page.wait_for_url("**/login?next=*", timeout=10000)
         page.fill("#token", "wrong")
-        page.click("#btn-token")
+        page.click("#btn-login")
+        page.wait_for_function("document.getElementById('login-status').textContent.includes('wrong token')", timeout=5000)
+        page.fill("#token", "tok-e2e-viewer")
+        page.click("#btn-login")
+        wait_js(page, "window.safearStats && window.safearStats.video.sides.left && window.safearStats.video.sides.left.frames > 3")
+        assert "/login" not in page.url
         page.click("#btn-pause")
-        page.wait_for_function("document.getElementById('toast').textContent.includes('wrong token')", timeout=5000)
+        page.wait_for_function("document.getElementById('toast').textContent.includes('not enough')", timeout=5000)
         assert console.state()["engine"]["paused"] is False
-        page.fill("#token", "tok-e2e-123")
-        page.click("#btn-token")
+        cookies = {c["name"]: c for c in page.context.cookies()}
+        assert cookies["safear_session"]["httpOnly"] and cookies["safear_session"]["sameSite"] == "Strict"
+        assert page.evaluate("document.cookie") == ""  # the page's scripts cannot read the session
+        page.close()
+
+        # the URL that `safear serve` prints: /login#token=... logs in and removes the token from the address bar
+        page = browser.new_page()
+        page.goto(console.url + "/login#token=tok-e2e-123")
+        wait_js(page, "window.safearStats && !location.href.includes('token')", 10.0)
+        page.wait_for_function("document.getElementById('btn-pause').textContent === 'Pause'", timeout=5000)
         page.click("#btn-pause")
         deadline = time.time() + 5
         while not console.state()["engine"]["paused"] and time.time() < deadline:
             time.sleep(0.05)
         assert console.state()["engine"]["paused"] is True
-        page.close()
-
-        # the URL that `safear serve` prints: the page takes the token and removes it from the address bar
-        page = browser.new_page()
-        page.goto(console.url + "/?token=tok-e2e-123")
-        wait_js(page, "window.safearStats && !location.search.includes('token')", 10.0)
-        page.wait_for_function("document.getElementById('btn-pause').textContent === 'Resume'", timeout=5000)
-        page.click("#btn-pause")
-        deadline = time.time() + 5
-        while console.state()["engine"]["paused"] and time.time() < deadline:
-            time.sleep(0.05)
-        assert console.state()["engine"]["paused"] is False
         assert not page.locator("#card-token").is_visible()
-        # and a request without the token is still refused
+        # and a request without a credential is still refused
         assert httpx.post(console.url + "/api/pause", timeout=5).status_code == 401
     finally:
         page.close()

@@ -491,3 +491,32 @@ def test_serve_cli_has_tls_options():
     help_text = [a.help for a in build_parser()._subparsers._group_actions[0].choices["serve"]._actions
                  if a.dest in ("ssl_certfile", "ssl_keyfile", "self_signed")]
     assert len(help_text) == 3 and all("default" in h for h in help_text)
+
+
+def test_a_client_that_reads_nothing_is_dropped(monkeypatch):
+    """``_send`` gives up on a socket whose send never completes (its peer reads nothing)."""
+    import asyncio
+
+    from server import app as app_mod, limits
+
+    monkeypatch.setattr(limits, "WS_SEND_TIMEOUT_S", 0.2)
+
+    class Stuck:
+        async def send_bytes(self, data):
+            await asyncio.sleep(3600)
+
+    t0 = time.perf_counter()
+    with pytest.raises(ConnectionError, match="reads nothing"):
+        asyncio.run(app_mod._send(Stuck(), b"frame"))
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_websocket_cap_per_client(cfg, fake_loop, static_dir):
+    c2 = cfg.updated({"server": {"max_ws_per_client": 2}})
+    app = create_app(c2, fake_loop, static_dir=static_dir, auth=make_policy(c2, "127.0.0.1"))
+    with TestClient(app, base_url=f"http://{LOOP_HOST}") as c:
+        with c.websocket_connect(f"ws://{LOOP_HOST}/ws/telemetry") as a, \
+                c.websocket_connect(f"ws://{LOOP_HOST}/ws/telemetry") as b:
+            a.receive_json(), b.receive_json()
+            assert _ws(c, "/ws/telemetry", LOOP_HOST, {}) == "refused 429"
+        assert _ws(c, "/ws/telemetry", LOOP_HOST, {}) == "open"  # freed when they closed

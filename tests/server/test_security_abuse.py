@@ -115,6 +115,21 @@ def test_unauthenticated_bodies_refused_on_headers(exposed_server):
         s.sendall(_request_head(port, "/api/pause", big, "Authorization: Bearer tok-abuse-1\r\n"))
         head = _answer(s, 3.0)
     assert head.startswith(b"HTTP/1.1 413"), head
+    # A chunked body (no Content-Length) is counted while it streams: 413 once past the route's 64 KiB.
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(f"POST /api/session/start HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+                  f"Authorization: Bearer tok-abuse-1\r\nTransfer-Encoding: chunked\r\n\r\n".encode())
+        piece = b"a" * 16384
+        sent = 0
+        try:
+            for _ in range(64):  # up to 1 MiB
+                s.sendall(b"%x\r\n%s\r\n" % (len(piece), piece))
+                sent += len(piece)
+        except OSError:
+            pass
+        head = _answer(s, 3.0)
+    print(f"chunked body: {head.split(b' ', 2)[1:2]} after {sent // 1024} KiB pushed")
+    assert head.startswith(b"HTTP/1.1 413"), head
     # Four refused 200 MiB uploads, pushed as fast as the server lets them: memory stays put.
     rss0 = ps.memory_info().rss
     chunk = b"x" * (1024 * 1024)

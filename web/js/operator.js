@@ -64,7 +64,13 @@ const gauges = {
   psm2: new Gauge($("gauge-psm2"), { label: "PSM2 · left instrument", ...gaugeOpts }),
   psm1: new Gauge($("gauge-psm1"), { label: "PSM1 · right instrument", ...gaugeOpts }),
 };
-if (cfg.auth_required && !getToken()) $("card-token").classList.remove("hidden");
+// The token card is for a console whose actions need a token and a tab that has none: not for an operator
+// who logged in (the session cookie carries the role).
+if (cfg.auth_required && !getToken()) {
+  api("/api/whoami").then((who) => {
+    if (!who || who.role !== "operator") $("card-token").classList.remove("hidden");
+  }, () => $("card-token").classList.remove("hidden"));
+}
 // The 3D scene is loaded from the *other* loopback name (127.0.0.1 <-> localhost): a different site, so
 // Chromium's site isolation renders it in its own process and its WebGL work (software-rendered on a
 // machine without a GPU) never holds up the overlay video or the gauges on this page. Elsewhere it is
