@@ -108,11 +108,12 @@ async def _send(ws: WebSocket, data: bytes | str) -> None:
     """Send one message; a client that has read nothing for ``limits.WS_SEND_TIMEOUT_S`` (its buffers full)
     is dropped rather than holding the stream (raises ``ConnectionError``)."""
     try:
-        if isinstance(data, bytes):
-            await asyncio.wait_for(ws.send_bytes(data), limits.WS_SEND_TIMEOUT_S)
-        else:
-            await asyncio.wait_for(ws.send_text(data), limits.WS_SEND_TIMEOUT_S)
-    except asyncio.TimeoutError:
+        async with asyncio.timeout(limits.WS_SEND_TIMEOUT_S):  # no extra task per message (wait_for makes one)
+            if isinstance(data, bytes):
+                await ws.send_bytes(data)
+            else:
+                await ws.send_text(data)
+    except TimeoutError:
         raise ConnectionError("client reads nothing: send timed out") from None
 
 
