@@ -26,7 +26,7 @@ def serve(port: int, exposed_token: str | None) -> None:
 
     from console_fakes import fake_factories
     from pipeline.config import load_config
-    from server import build_web, limits
+    from server import build_web
     from server.app import create_app
     from server.auth import AuthPolicy, make_policy
     from server.engine import PerceptionLoop
@@ -36,11 +36,16 @@ def serve(port: int, exposed_token: str | None) -> None:
     build_web.build(build_web.WEB_DIR, static)
     src_f, pipe_f, _ = fake_factories()
     loop = PerceptionLoop(cfg, "fake:30", source_factory=src_f, pipeline_factory=pipe_f).start()
-    policy = (AuthPolicy(token=exposed_token, loopback=False, viewer_token=exposed_token + "-viewer")
-              if exposed_token else make_policy(cfg, "127.0.0.1"))
+    policy = (AuthPolicy(token=exposed_token, loopback=False) if exposed_token else make_policy(cfg, "127.0.0.1"))
     app = create_app(cfg, loop, static_dir=static, auth=policy)
+    try:
+        from server import limits
+
+        bounds = limits.uvicorn_limits(cfg)
+    except ImportError:  # an older checkout (to measure what the limits change): uvicorn's defaults
+        bounds = {}
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error", access_log=False,
-                            ws_per_message_deflate=False, lifespan="on", **limits.uvicorn_limits(cfg))
+                            ws_per_message_deflate=False, lifespan="on", **bounds)
     server = uvicorn.Server(config)
 
     async def main() -> None:
