@@ -6,7 +6,7 @@
   ``max_connections_per_client`` TCP connections open per client address and ``connection_rate_per_client``
   new ones per second (a bucket of twice that; more are closed at once, before anything is parsed), ``max_ws_per_client`` WebSockets per client address (more are refused with 429
   before the handshake completes).
-- Time: request headers must be complete within ``HEADER_TIMEOUT_S`` of the connection opening or of the
+- Time and size: request headers must be complete within ``HEADER_TIMEOUT_S`` and ``MAX_HEADER_BYTES`` of the connection opening or of the
   request's first byte (slow-header connections are closed); an idle keep-alive connection is closed after
   ``KEEP_ALIVE_S``; a WebSocket client that reads nothing for ``WS_SEND_TIMEOUT_S`` (its send buffer full)
   is closed; one that sends more than ``WS_MAX_MESSAGES_PER_S`` messages a second, or a message over
@@ -33,6 +33,8 @@ SAMPLES_BODY_LIMIT = 16 * MIB
 """A remote logger's sample batch (``POST /api/study/sessions/{id}/samples``)."""
 
 HEADER_TIMEOUT_S = 5.0
+MAX_HEADER_BYTES = 64 * KIB
+"""A request line and headers larger than this close the connection (httptools itself has no limit)."""
 KEEP_ALIVE_S = 5
 WS_SEND_TIMEOUT_S = 5.0
 WS_MAX_MESSAGES_PER_S = 400
@@ -118,6 +120,7 @@ def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_T
     class GuardedHttpProtocol(Base):  # type: ignore[misc, valid-type]
         _safear_ip: str | None = None
         _safear_timer: asyncio.TimerHandle | None = None
+        _safear_head = 0
 
         def connection_made(self, transport: Any) -> None:  # type: ignore[override]
             super().connection_made(transport)
@@ -132,6 +135,7 @@ def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_T
 
         def _arm(self) -> None:
             self._disarm()
+            self._safear_head = 0
             self._safear_timer = self.loop.call_later(header_timeout_s, self._header_timeout)
 
         def _disarm(self) -> None:
@@ -153,6 +157,11 @@ def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_T
         def data_received(self, data: bytes) -> None:
             if self._safear_timer is None and self.cycle is not None and self.cycle.response_complete:
                 self._arm()  # a keep-alive connection's next request: its headers get the same deadline
+            if self._safear_timer is not None:  # still in the headers: bound their size too
+                self._safear_head += len(data)
+                if self._safear_head > MAX_HEADER_BYTES:
+                    self.transport.close()
+                    return
             super().data_received(data)
 
         def on_message_begin(self) -> None:

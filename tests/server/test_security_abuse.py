@@ -319,3 +319,30 @@ def test_viewer_keeps_its_frame_rate_under_abuse(loopback_server, tmp_path):
           f"{len(slow) - timed_out}")
     assert len(slow) == 20 and max(slow) < 5.0 + 3.0, slow
     assert timed_out >= 10, slow
+
+
+@pytest.mark.slow
+def test_oversized_headers_close_the_connection(loopback_server):
+    _, port = loopback_server
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(f"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n".encode())
+        closed = False
+        try:
+            for _ in range(256):  # 1 MiB of headers
+                s.sendall(b"X-Pad: " + b"a" * 4088 + b"\r\n")
+        except OSError:
+            closed = True
+        if not closed:
+            s.settimeout(3.0)
+            try:
+                got = s.recv(1024)
+                closed = got == b"" or got.startswith(b"HTTP/1.1 4")  # closed, or refused with an answer
+            except socket.timeout:
+                closed = False
+            except OSError:
+                closed = True
+    assert closed, "1 MiB of request headers were accepted"
+    # The server still answers others.
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(f"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+        assert _answer(s, 3.0).startswith(b"HTTP/1.1 200")
