@@ -155,14 +155,15 @@ def guarded_http_protocol(*, per_client: int, header_timeout_s: float = HEADER_T
                 self._safear_ip = None
 
         def data_received(self, data: bytes) -> None:
-            if self._safear_timer is None and self.cycle is not None and self.cycle.response_complete:
-                self._arm()  # a keep-alive connection's next request: its headers get the same deadline
-            if self._safear_timer is not None:  # still in the headers: bound their size too
+            # A keep-alive connection's next request is armed by on_message_begin (its first byte); the idle time
+            # before it is uvicorn's keep-alive timeout.
+            super().data_received(data)
+            if self._safear_timer is not None and not self.transport.is_closing():
+                # Still in the request line and headers after this read (a read that completed them disarmed
+                # the timer, so body bytes are never counted): bound their size.
                 self._safear_head += len(data)
                 if self._safear_head > MAX_HEADER_BYTES:
                     self.transport.close()
-                    return
-            super().data_received(data)
 
         def on_message_begin(self) -> None:
             super().on_message_begin()
