@@ -64,7 +64,13 @@ const gauges = {
   psm2: new Gauge($("gauge-psm2"), { label: "PSM2 · left instrument", ...gaugeOpts }),
   psm1: new Gauge($("gauge-psm1"), { label: "PSM1 · right instrument", ...gaugeOpts }),
 };
-if (cfg.auth_required && !getToken()) $("card-token").classList.remove("hidden");
+// The token card is for a console whose actions need a token and a tab that has none: not for an operator
+// who logged in (the session cookie carries the role).
+if (cfg.auth_required && !getToken()) {
+  api("/api/whoami").then((who) => {
+    if (!who || who.role !== "operator") $("card-token").classList.remove("hidden");
+  }, () => $("card-token").classList.remove("hidden"));
+}
 // The 3D scene is loaded from the *other* loopback name (127.0.0.1 <-> localhost): a different site, so
 // Chromium's site isolation renders it in its own process and its WebGL work (software-rendered on a
 // machine without a GPU) never holds up the overlay video or the gauges on this page. Elsewhere it is
@@ -73,7 +79,8 @@ function sceneUrl() {
   const mode = new URLSearchParams(location.search).get("scene");
   const other = { "127.0.0.1": "localhost", localhost: "127.0.0.1", "[::1]": "127.0.0.1" }[location.hostname];
   const query = sceneDpr ? `?fixedDpr=${sceneDpr}` : "";
-  if (mode === "same" || !other) return `/viser/${query}`;
+  // A login session cookie belongs to this host name only: with a login the scene must be same-origin.
+  if (mode === "same" || !other || cfg.login_required) return `/viser/${query}`;
   return `${location.protocol}//${other}${location.port ? `:${location.port}` : ""}/viser/${query}`;
 }
 // Without a GPU the browser renders WebGL in software (SwiftShader, llvmpipe). viser then renders each scene
@@ -264,6 +271,9 @@ function renderPanels() {
     put("s-dropped", String(eng.dropped));
     put("s-errors", String(eng.errors));
     put("s-lasterr", eng.last_error || "–");
+    const ss = eng.source_state;
+    put("s-source", ss ? `${ss.state}${ss.reason ? `: ${ss.reason}` : ""}` : "–");
+    $("s-source").className = ss && ss.state !== "running" ? "bad" : "";
   }
   renderCalibration(serverState && "calibration" in serverState ? serverState.calibration : telemetry.calibration);
   if (serverState) {
