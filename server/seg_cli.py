@@ -33,7 +33,11 @@ TABLE_HEADER = ("DSC", "Accuracy", "Specificity", "Sensitivity", "Precision", "P
 
 
 # ----------------------------------------------------------------------------------------------------- helpers
-def _train_config(args: argparse.Namespace):
+def _train_config(args: argparse.Namespace, *, kind: str, init=None, image_width: int = 0):
+    """TrainConfig from the command line. ``kind``: "drive" | "sim" | "folder" (data-dependent defaults);
+    ``init``: the ``--init`` checkpoint, whose network, normalisation and input width are taken over (a
+    conflicting explicit option is an error: the weights would not load); ``image_width``: the training images'
+    width, px, when they share one (turns ``--input-width`` into an input scale)."""
     from pipeline.seg.models import ModelConfig
     from pipeline.seg.train import TrainConfig
 
@@ -45,10 +49,36 @@ def _train_config(args: argparse.Namespace):
         net["num_res_units"] = args.res_units
     over: dict[str, Any] = {"model": args.model, "net": ModelConfig(**net), "seed": args.seed, "threads": args.threads}
     for k in ("epochs", "patches_per_epoch", "patience", "lr", "batch", "patch", "fg_fraction", "normalisation",
-              "input_scale", "val_fraction"):
+              "input_scale", "val_fraction", "augment", "crops_per_image", "gap"):
         v = getattr(args, k, None)
         if v is not None:
             over[k] = v
+    if kind == "drive" and args.normalisation is None:
+        over["normalisation"] = "green_clahe"
+    if kind == "folder":
+        over.setdefault("augment", "endoscopy")
+        over["val_split"] = "time"  # frames of one recording: never validate on a training frame's neighbour
+    if init is not None:
+        if args.model not in (None, init.name):
+            raise SystemExit(f"safear seg train: --model {args.model} but --init holds a {init.name}")
+        if net and ModelConfig(**{**init.net.model_dump(), **net}) != init.net:
+            raise SystemExit(f"safear seg train: --channels/--res-units differ from --init's network {init.net}")
+        if args.normalisation not in (None, init.normalisation):
+            raise SystemExit(f"safear seg train: --normalisation {args.normalisation} but --init was trained with "
+                             f"{init.normalisation}")
+        over.update(model=init.name, net=init.net, normalisation=init.normalisation)
+        if args.input_scale is None and args.input_width is None:
+            if init.input_width and image_width:
+                over["input_scale"] = init.input_width / image_width
+            else:
+                over["input_scale"] = init.input_scale
+    if args.input_width is not None:
+        if not image_width:
+            raise SystemExit("safear seg train: --input-width needs training images of one width; use --input-scale")
+        over["input_scale"] = args.input_width / image_width
+    over.setdefault("model", "unet")
+    if over.get("model") is None:
+        over["model"] = "unet"
     if args.no_bf16:
         over["bf16"] = False
     return TrainConfig(**over)
@@ -118,18 +148,31 @@ def _pooled_cols(metrics: dict[str, Any]) -> dict[str, tuple[float, float]]:
 
 
 def _load_data(args: argparse.Namespace):
-    """(kind, samples_by_split) for --data / --images."""
+    """(kind, samples_by_split) for --data / --images: "folder" ({"all": ...}: --images/--masks, or a --data
+    folder holding images/ and masks/ itself), "drive" ({"training", "test"}) or "sim" ({"all": ...}).
+
+    Pairing problems (duplicates, orphans), unreadable files and masks of another aspect ratio exit 2 with one
+    ``safear seg: ...`` message listing the files."""
     from pipeline.seg import data as D
 
-    if getattr(args, "images", None):
-        if not args.masks:
-            raise SystemExit("safear seg: --images needs --masks")
-        return "folder", {"test": D.load_folder_pair(args.images, args.masks, args.fov)}
-    if args.data is None:
-        raise SystemExit("safear seg: give --data DIR (DRIVE root or simulated export) or --images/--masks")
-    if D.is_drive(args.data):
-        return "drive", {"training": D.load_drive(args.data, "training"), "test": D.load_drive(args.data, "test")}
-    return "sim", {"all": D.load_sim_export(args.data)}
+    try:
+        if getattr(args, "images", None):
+            if not args.masks:
+                raise SystemExit("safear seg: --images needs --masks")
+            return "folder", {"all": D.load_folder_pair(args.images, args.masks, args.fov)}
+        if args.data is None:
+            raise SystemExit("safear seg: give --data DIR (DRIVE root, simulated export, or a folder with images/ "
+                             "and masks/) or --images DIR --masks DIR")
+        if not Path(args.data).is_dir():
+            raise SystemExit(f"safear seg: not a folder: {args.data}")
+        if D.is_drive(args.data):
+            return "drive", {"training": D.load_drive(args.data, "training"), "test": D.load_drive(args.data, "test")}
+        if D.is_flat_folder(args.data):
+            return "folder", {"all": D.load_flat_folder(args.data)}
+        return "sim", {"all": D.load_sim_export(args.data)}
+    except (FileNotFoundError, ValueError) as e:
+        print(f"safear seg: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def _groups(samples) -> list[str]:
@@ -138,29 +181,40 @@ def _groups(samples) -> list[str]:
 
 # ------------------------------------------------------------------------------------------------------- train
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train one network; DRIVE: train + test; sim export: k-fold cross validation (+ the held-out model)."""
+    """Train one network; DRIVE: train + test; sim export: k-fold over its videos (+ the held-out model);
+    a folder of one recording: k-fold over time-ordered blocks (+ the model trained on every frame)."""
     import torch
 
-    from pipeline.seg.train import evaluate, network_width, save_checkpoint, train
+    from pipeline.seg.train import evaluate, load_checkpoint, network_width, save_checkpoint, train
 
-    cfg = _train_config(args)
     log = _logger(args.log)
-    init_state = None
-    if args.init:
-        from pipeline.seg.train import load_checkpoint
-
-        init_state = load_checkpoint(args.init).model.state_dict()
-        log(f"starting from {args.init}")
     kind, data = _load_data(args)
+    init, init_state = None, None
+    if args.init:
+        try:
+            init = load_checkpoint(args.init)
+        except (FileNotFoundError, ValueError, RuntimeError, KeyError) as e:
+            print(f"safear seg train: --init {args.init}: {e}", file=sys.stderr)
+            return 2
+        init_state = init.model.state_dict()
+        log(f"starting from {args.init} ({init.name} {list(init.net.channels)}, {init.normalisation}, "
+            f"input width {init.input_width or 'unknown'})")
+    pool = data["training"] if kind == "drive" else data["all"]
+    widths = {s.image.shape[1] for s in pool}
+    cfg = _train_config(args, kind=kind, init=init, image_width=widths.pop() if len(widths) == 1 else 0)
     command = _command_line()
     device = torch.device(args.device) if args.device else None
-    report: dict[str, Any] = {"model": cfg.model, "data": str(args.data), "kind": kind, "command": command,
-                              "init": str(args.init) if args.init else None,
+    report: dict[str, Any] = {"model": cfg.model, "data": str(args.data or args.images), "kind": kind,
+                              "command": command, "init": str(args.init) if args.init else None,
                               "train_config": cfg.model_dump(mode="json"), "folds": []}
+    if kind == "folder":
+        try:
+            return _train_folder(args, cfg, data["all"], init=init, init_state=init_state, device=device, log=log,
+                                 report=report, command=command)
+        except ValueError as e:  # e.g. too few frames for the folds, the gap and a validation split
+            print(f"safear seg train: {e}", file=sys.stderr)
+            return 2
     if kind == "drive":
-        if cfg.normalisation == "bgr_standardise" and args.normalisation is None:
-            cfg = cfg.model_copy(update={"normalisation": "green_clahe"})
-            report["train_config"] = cfg.model_dump(mode="json")
         log(f"DRIVE: {len(data['training'])} training images, {len(data['test'])} test images; {cfg.model}")
         res = train(data["training"], cfg, device=device, progress=not args.quiet, log=log, init_state=init_state)
         ev = evaluate(res.model, data["test"], normalisation=cfg.normalisation, roi=cfg.patch,
@@ -183,7 +237,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         samples = data["all"]
         groups = _groups(samples)
-        k = min(args.folds, len(groups))
+        k = min(6 if args.folds is None else args.folds, len(groups))
         if k < 2 and len(groups) < 2:
             raise SystemExit("safear seg: a simulated export needs at least two folds (videos)")
         holdout = args.holdout or groups[0]
@@ -224,6 +278,103 @@ def cmd_train(args: argparse.Namespace) -> int:
         _write_results(args.results, report)
         log(f"wrote {args.results}")
     return 0
+
+
+def _train_folder(args: argparse.Namespace, cfg, samples, *, init, init_state, device, log, report: dict[str, Any],
+                  command: str) -> int:
+    """One recording (a flat folder): time-ordered k-fold cross validation, then the model trained on every frame.
+
+    Each fold trains on the frames outside its block (minus ``cfg.gap`` neighbours on each side) with exactly the
+    settings of the final model and is scored on its block; with ``--init`` the starting weights are scored on the
+    same block for comparison."""
+    from pipeline.seg.data import time_key, time_ordered_folds
+    from pipeline.seg.train import evaluate, network_width, save_checkpoint, train
+
+    samples = sorted(samples, key=lambda s: time_key(s.name))
+    names = [s.name for s in samples]
+    k = 5 if args.folds is None else args.folds
+    eval_kw = dict(normalisation=cfg.normalisation, roi=cfg.patch, overlap=cfg.val_overlap, bf16=False, whole=True,
+                   model_name=cfg.model, input_scale=cfg.input_scale, device=device)
+    log(f"folder: {len(samples)} frames {names[0]} .. {names[-1]} (time order = name order); {cfg.model}, "
+        f"input scale {cfg.input_scale:.4g}, augment {cfg.augment}")
+    rows = []
+    if k >= 2:
+        try:
+            folds = time_ordered_folds(names, k, gap=cfg.gap)
+        except ValueError as e:
+            raise SystemExit(f"safear seg train: {e}") from None
+        for b, (tr_idx, va_idx) in enumerate(folds):
+            tr, te = [samples[i] for i in sorted(tr_idx)], [samples[i] for i in sorted(va_idx)]
+            log(f"fold {b}: validate {te[0].name} .. {te[-1].name} ({len(te)}), train on {len(tr)} frames "
+                f"(gap {cfg.gap})")
+            res = train(tr, cfg, device=device, progress=not args.quiet, log=log, init_state=init_state)
+            ev = evaluate(res.model, te, threshold=res.threshold, **eval_kw)
+            row = {"fold": b, "frames": [s.name for s in te], "train_frames": [s.name for s in tr],
+                   "dice": ev.metrics["mean"]["dice"], "dice_std": ev.metrics["std"]["dice"],
+                   "dice_pooled": ev.metrics["pooled"]["dice"], "per_image": ev.metrics["per_image"],
+                   "threshold": res.threshold, "train_seconds": res.seconds, "history": res.history}
+            if init is not None:
+                ev0 = evaluate(init.model, te, threshold=init.threshold, **eval_kw)
+                row["init_dice"] = ev0.metrics["mean"]["dice"]
+                row["init_per_image"] = ev0.metrics["per_image"]
+            rows.append(row)
+            report["folds"].append(row)
+            log(f"fold {b}: dice {row['dice']:.4f} (pooled {row['dice_pooled']:.4f})"
+                + (f"; --init weights {row['init_dice']:.4f}" if "init_dice" in row else "")
+                + f"  {res.seconds:.0f}s")
+            _write_results(args.results, report)
+        report["table"] = _fold_summary(rows)
+        print(format_folder_table(rows, report["table"], init=init is not None))
+    if args.out:
+        log(f"final model: all {len(samples)} frames")
+        res = train(samples, cfg, device=device, progress=not args.quiet, log=log, init_state=init_state)
+        fit = evaluate(res.model, samples, threshold=res.threshold, **eval_kw)
+        report["final"] = {"train_seconds": res.seconds, "history": res.history, "threshold": res.threshold,
+                           "train_fit_dice": fit.metrics["mean"]["dice"], "per_image": fit.metrics["per_image"]}
+        save_checkpoint(args.out, res.model, cfg, threshold=res.threshold, command=command,
+                        input_width=network_width(samples, cfg.input_scale),
+                        extra={"data": "folder", "frames": names, "init": report["init"],
+                               "cv": report.get("table"), "train_fit_dice": fit.metrics["mean"]["dice"],
+                               "best_epoch": res.best_epoch})
+        log(f"wrote {args.out} (training-frame fit: dice {fit.metrics['mean']['dice']:.4f}; {res.seconds:.0f}s)")
+        _write_onnx(args.out, log)
+    _write_results(args.results, report)
+    if args.results:
+        log(f"wrote {args.results}")
+    return 0
+
+
+def _fold_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and std over folds of the per-fold mean Dice, and the mean over every held-out frame."""
+    out: dict[str, Any] = {}
+    for key, per in (("dice", "per_image"), ("init_dice", "init_per_image")):
+        if rows and key in rows[0]:
+            v = np.array([r[key] for r in rows], float)
+            frames = np.array([p["dice"] for r in rows for p in r[per]], float)
+            out[key] = {"mean_over_folds": float(np.nanmean(v)), "std_over_folds": float(np.nanstd(v)),
+                        "mean_over_frames": float(np.nanmean(frames)), "frames": int(frames.size)}
+    return out
+
+
+def format_folder_table(rows: list[dict[str, Any]], summary: dict[str, Any], *, init: bool) -> str:
+    """The time-ordered k-fold table (Markdown): per fold the held-out frames and the mean Dice."""
+    head = "| fold | held-out frames | training frames | Dice (fine-tuned) |" + (" Dice (--init weights) |" if init
+                                                                             else "")
+    lines = ["Time-ordered k-fold, agreement (Dice) with the reference masks, mean over each block's frames", "",
+             head, "|" + " --- |" * (head.count("|") - 1)]
+    for r in rows:
+        cells = [str(r["fold"]), f"{r['frames'][0]} .. {r['frames'][-1]} ({len(r['frames'])})",
+                 str(len(r["train_frames"])), f"{r['dice']:.3f} ± {r['dice_std']:.3f}"]
+        if init:
+            cells.append(f"{r['init_dice']:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    d = summary["dice"]
+    cells = ["all", f"mean ± std over folds ({d['frames']} frames: {d['mean_over_frames']:.3f})", "",
+             f"{d['mean_over_folds']:.3f} ± {d['std_over_folds']:.3f}"]
+    if init:
+        cells.append(f"{summary['init_dice']['mean_over_folds']:.3f}")
+    lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _write_onnx(weights: Path, log) -> None:
@@ -287,9 +438,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             samples = [s for s in data["all"] if s.group == g] if g and not args.all_folds else data["all"]
             if not samples:
                 samples = data["all"]
+        elif kind == "folder":
+            samples = data["all"]
         else:
             samples = data["test"]
-        whole = kind == "sim" and not args.sliding_window
+        whole = kind in ("sim", "folder") and not args.sliding_window
         ev = evaluate(ck.model, samples, normalisation=ck.normalisation, roi=ck.patch, overlap=args.overlap,
                       bf16=args.bf16, whole=whole, model_name=ck.name, input_scale=ck.input_scale,
                       threshold=args.threshold or ck.threshold)
@@ -297,7 +450,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         name = Path(wpath).stem
         res = _row(m, pooled=kind == "drive")
         res.update({"std": {k: m["std"][k] for k in TABLE_KEYS}, "per_image_mean": _row(m), "images": m["images"],
-                    "pooled": kind == "drive"})
+                    "pooled": kind == "drive", "per_image": m["per_image"]})
         out[name] = res
         table[name + (" (pooled)" if kind == "drive" else "")] = (_pooled_cols(m) if kind == "drive"
                                                                   else _per_image_cols(m))
@@ -385,46 +538,93 @@ def add_seg_parsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_export)
 
-    p = ssub.add_parser("train", help="train a MONAI network (DRIVE root or simulated export)")
-    p.add_argument("--data", type=Path, required=True, help="DRIVE root or simulated segmentation export")
-    p.add_argument("--model", choices=MODEL_NAMES, default="unet")
-    p.add_argument("--folds", type=int, default=6, help="k-fold cross validation over the export's videos")
+    from pipeline.seg.train import TrainConfig
+
+    def d(field: str) -> str:
+        return f"(default: {TrainConfig.model_fields[field].default})"
+
+    p = ssub.add_parser("train", help="train a MONAI network (DRIVE root, simulated export, or an image/mask folder)",
+                        description="Train a segmentation network. Data: --data DRIVE_ROOT | SIM_EXPORT | DIR (DIR "
+                                    "holds images/ and masks/ of one recording), or --images DIR --masks DIR. Images "
+                                    "and masks pair by the full file stem (docs/segmentation.md); masks at another "
+                                    "resolution are resized to their image (nearest).")
+    p.add_argument("--data", type=Path, default=None,
+                   help="DRIVE root, simulated segmentation export, or a folder with images/ and masks/ "
+                        "(default: none; or give --images/--masks)")
+    p.add_argument("--images", type=Path, default=None,
+                   help="folder of training images of one recording (time order = name order) (default: none)")
+    p.add_argument("--masks", type=Path, default=None,
+                   help="folder of their masks, same stems, any resolution of the same aspect (default: none)")
+    p.add_argument("--fov", type=Path, default=None, help="folder of FOV masks: train only inside them (default: none)")
+    p.add_argument("--model", choices=MODEL_NAMES, default=None, help="network (default: unet, or --init's)")
+    p.add_argument("--folds", type=int, default=None,
+                   help="k-fold cross validation: over a simulated export's videos (default 6) or over "
+                        "time-ordered blocks of a folder's frames (default 5); 0 or 1 = none")
+    p.add_argument("--gap", type=int, default=None,
+                   help="folder data: frames left out on each side of a validation block, so that no training "
+                        f"frame is a close neighbour in time of a validation frame {d('gap')}")
     p.add_argument("--holdout", default=None,
-                   help="fold whose model is saved to --out (default: the first, video_0_baseline = the live scene)")
-    p.add_argument("--out", type=Path, default=None, help="checkpoint to write (.pt)")
-    p.add_argument("--results", type=Path, default=None, help="JSON report (history, per-fold metrics)")
-    p.add_argument("--log", type=Path, default=None, help="append one line per epoch to this file")
-    p.add_argument("--init", type=Path, default=None, help="start from this checkpoint's weights (same network)")
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--patches-per-epoch", type=int, default=None)
-    p.add_argument("--patience", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--patch", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--fg-fraction", type=float, default=None)
+                   help="simulated export: fold whose model is saved to --out (default: the first, "
+                        "video_0_baseline = the live scene)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="checkpoint to write (.pt, with NAME.onnx beside it); folder data: trained on every frame "
+                        "(default: none)")
+    p.add_argument("--results", type=Path, default=None,
+                   help="JSON report: history, per-fold and per-frame metrics (default: none)")
+    p.add_argument("--log", type=Path, default=None, help="append one line per epoch to this file (default: none)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="fine-tune from this checkpoint (e.g. pipeline/perception/weights/unet_sim.pt): its network, "
+                        "normalisation and input width are taken over (default: none = seeded random weights)")
+    p.add_argument("--augment", choices=["dihedral", "endoscopy"], default=None,
+                   help="augmentation preset: dihedral = flips, quarter turns, intensity jitter; endoscopy = also "
+                        "rotation, scale, specular highlights, haze, lighting, colour, blur, noise (default: "
+                        "endoscopy for folder data, dihedral for DRIVE and simulated exports)")
+    p.add_argument("--epochs", type=int, default=None, help=f"maximum epochs {d('epochs')}")
+    p.add_argument("--patches-per-epoch", type=int, default=None,
+                   help=f"training patches per epoch {d('patches_per_epoch')}")
+    p.add_argument("--patience", type=int, default=None,
+                   help=f"stop after this many epochs without a better validation Dice {d('patience')}")
+    p.add_argument("--batch", type=int, default=None, help=f"patches per optimiser step {d('batch')}")
+    p.add_argument("--crops-per-image", type=int, default=None,
+                   help=f"patches cut from each augmented image (divides --batch) {d('crops_per_image')}")
+    p.add_argument("--patch", type=int, default=None, help=f"training patch side, px {d('patch')}")
+    p.add_argument("--lr", type=float, default=None, help=f"peak learning rate (one-cycle) {d('lr')}")
+    p.add_argument("--fg-fraction", type=float, default=None,
+                   help=f"share of patches centred on a vessel pixel {d('fg_fraction')}")
     p.add_argument("--normalisation", choices=["bgr_standardise", "green_clahe"], default=None,
-                   help="default: green_clahe on DRIVE, bgr_standardise otherwise")
-    p.add_argument("--channels", default=None, help="comma-separated feature maps per level, e.g. 16,32,64,128")
-    p.add_argument("--res-units", type=int, default=None)
-    p.add_argument("--input-scale", type=float, default=None, help="train/run on images resized by this factor")
-    p.add_argument("--val-fraction", type=float, default=None, help="share of training images for validation")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2)
+                   help="default: --init's; else green_clahe on DRIVE, bgr_standardise otherwise")
+    p.add_argument("--channels", default=None,
+                   help="comma-separated feature maps per level, e.g. 8,16,32,64 (default: 16,32,64,128, or --init's)")
+    p.add_argument("--res-units", type=int, default=None,
+                   help="residual units per UNet block (default: 1, or --init's)")
+    p.add_argument("--input-scale", type=float, default=None,
+                   help="train/run on images resized by this factor (default: 1.0; with --init: the factor that "
+                        "gives --init's input width)")
+    p.add_argument("--input-width", type=int, default=None,
+                   help="train/run on images resized to this width, px; overrides --input-scale (default: none)")
+    p.add_argument("--val-fraction", type=float, default=None,
+                   help="share of training images held out for early stopping and the threshold (folder data: "
+                        f"the latest frames, --gap apart); 0 = none, fixed epochs, threshold 0.5 {d('val_fraction')}")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation, split, sampling (default: 0)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2)")
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--no-bf16", action="store_true", help="train in fp32")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-bf16", action="store_true", help="train in fp32 (default: bf16 autocast where supported)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (default: progress bar shown)")
     p.set_defaults(func=cmd_train)
 
     p = ssub.add_parser("eval", help="Table II of trained weights (or of training results with --table)")
-    p.add_argument("--data", type=Path, default=None, help="DRIVE root (test split) or simulated export")
-    p.add_argument("--images", type=Path, default=None)
-    p.add_argument("--masks", type=Path, default=None)
+    p.add_argument("--data", type=Path, default=None,
+                   help="DRIVE root (test split), simulated export, or a folder with images/ and masks/")
+    p.add_argument("--images", type=Path, default=None, help="folder of images (pairs by full file stem)")
+    p.add_argument("--masks", type=Path, default=None,
+                   help="folder of masks; another resolution of the same aspect is resized (nearest)")
     p.add_argument("--fov", type=Path, default=None, help="FOV masks: metrics only inside them")
     p.add_argument("--weights", type=Path, action="append", default=[], help="checkpoint(s) (.pt), repeatable")
     p.add_argument("--table", type=Path, nargs="+", default=None, help="merge `seg train --results` JSON files")
     p.add_argument("--all-folds", action="store_true", help="sim export: every fold, not only the held-out one")
     p.add_argument("--overlap", type=float, default=0.25, help="sliding-window overlap")
-    p.add_argument("--sliding-window", action="store_true", help="sim export: 128x128 windows, not whole frames")
+    p.add_argument("--sliding-window", action="store_true",
+                   help="sim export / folder: 128x128 windows, not whole frames (default: whole frames, as live)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast inference")
     p.add_argument("--threshold", type=float, default=None, help="override the checkpoint's tuned threshold")
     p.add_argument("--threads", type=int, default=2)

@@ -1,5 +1,5 @@
-"""Segmentation datasets: loading (DRIVE, simulated exports, any image/mask folder pair), input normalisation and
-the vessel-biased patch sampler.
+"""Segmentation datasets: loading (DRIVE, simulated exports, any image/mask folder pair), pairing by file stem,
+time-ordered folds of one recording, and input normalisation (patch sampling and augmentation: ``augment.py``).
 
 This module reads files (it is offline tooling for ``safear seg``, like ``pipeline/sim/export.py`` writes them); the
 arrays it returns are what the rest of ``pipeline/seg`` and the live segmenter work on:
@@ -17,7 +17,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Literal, Sequence
+from typing import Literal, Sequence
 
 import cv2
 import numpy as np
@@ -93,53 +93,171 @@ def _to_uint8(a: np.ndarray) -> np.ndarray:
     return np.clip(a / hi * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def _key(path: Path) -> str:
-    """Pairing key: the first run of digits of the file name (DRIVE ``21_training`` <-> ``21_manual1``), else the
-    stem with common mask suffixes removed."""
-    m = re.search(r"\d+", path.stem)
-    if m:
-        return str(int(m.group()))
-    return re.sub(r"(_mask|_manual\d*|_label|_gt|_fov)$", "", path.stem)
+ROLE_SUFFIXES: tuple[str, ...] = ("_training_mask", "_training", "_test_mask", "_test", "_manual1", "_manual2",
+                                  "_manual", "_mask", "_label", "_labels", "_gt", "_fov", "_image", "_img")
+"""Role words a file name may end with; one of them is dropped before pairing (longest first, case-insensitive)."""
+
+
+def pairing_key(path: Path) -> str:
+    """The pairing key of an image, mask or FOV file: its full stem (name without the last extension), with at most
+    one trailing role word of ``ROLE_SUFFIXES`` removed.
+
+    Digits are never re-read or stripped, so ``run2_000007`` stays ``run2_000007`` and ``7`` does not pair with
+    ``007``. Examples: ``021300.jpg`` -> ``021300``; ``run2_000007_mask.png`` -> ``run2_000007``; DRIVE's
+    ``21_training.tif``, ``21_manual1.gif`` and ``21_training_mask.gif`` -> ``21``.
+    """
+    stem = Path(path).stem
+    low = stem.lower()
+    for suffix in sorted(ROLE_SUFFIXES, key=len, reverse=True):
+        if low.endswith(suffix) and len(stem) > len(suffix):
+            return stem[: -len(suffix)]
+    return stem
 
 
 def _list_images(folder: Path) -> list[Path]:
-    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    return sorted(p for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+class PairingError(ValueError):
+    """Images and masks do not pair one to one; the message lists every offending file."""
+
+
+def _by_key(files: list[Path], folder: Path, role: str) -> dict[str, Path]:
+    groups: dict[str, list[Path]] = {}
+    for p in files:
+        groups.setdefault(pairing_key(p), []).append(p)
+    dups = {k: v for k, v in groups.items() if len(v) > 1}
+    if dups:
+        lines = [f"  {k}: " + ", ".join(p.name for p in v) for k, v in sorted(dups.items())]
+        raise PairingError(f"{folder}: {len(dups)} {role} key(s) name more than one file (pairing key = the full "
+                           f"file stem, see docs/segmentation.md):\n" + "\n".join(lines))
+    return {k: v[0] for k, v in groups.items()}
+
+
+def _names(paths: list[Path], limit: int = 20) -> str:
+    names = [p.name for p in paths]
+    more = f" ... and {len(names) - limit} more" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def pair_files(images: Path, masks: Path, fov: Path | None = None) -> list[tuple[Path, Path, Path | None]]:
+    """Pair every image of folder ``images`` with exactly one mask of ``masks`` (and FOV mask of ``fov``) by
+    ``pairing_key``; returned in the order of the image names.
+
+    Raises:
+        FileNotFoundError: a folder is missing or holds no image files.
+        PairingError: two files of one folder share a key (e.g. ``a.png`` and ``a.jpg``), or a file of any folder
+            has no partner (orphans of every folder are listed, not only the first).
+    """
+    folders = [("image", images), ("mask", masks)] + ([("FOV", fov)] if fov else [])
+    listed = {}
+    for role, d in folders:
+        if not Path(d).is_dir():
+            raise FileNotFoundError(f"not a folder: {d}")
+        files = _list_images(Path(d))
+        if not files:
+            raise FileNotFoundError(f"no {role} files ({', '.join(IMAGE_SUFFIXES)}) in {d}")
+        listed[role] = _by_key(files, Path(d), role)
+    keys = set(listed["image"])
+    problems = []
+    for role, d in folders[1:]:
+        other = set(listed[role])
+        if keys - other:
+            problems.append(f"  images without a {role} in {d}: "
+                            + _names([listed["image"][k] for k in sorted(keys - other)]))
+        if other - keys:
+            problems.append(f"  {role} files without an image in {images}: "
+                            + _names([listed[role][k] for k in sorted(other - keys)]))
+    if problems:
+        raise PairingError("images and masks do not pair one to one (pairing key = the full file stem, "
+                           "see docs/segmentation.md):\n" + "\n".join(problems))
+    return [(listed["image"][k], listed["mask"][k], listed["FOV"][k] if fov else None)
+            for k in sorted(keys, key=lambda k: listed["image"][k].name)]
+
+
+def fit_mask(mask: np.ndarray, shape: tuple[int, int], *, name: str = "", max_aspect_error: float = 0.02
+             ) -> np.ndarray:
+    """``mask`` (h, w) bool resized to ``shape`` (H, W) with nearest-neighbour interpolation (labels stay labels).
+
+    A lab often stores masks at another resolution than its images (the shared in-vivo set: 1280x960 images,
+    640x480 masks). A mask whose aspect ratio differs by more than ``max_aspect_error`` is refused: that is a crop
+    or a wrong pairing, and stretching it would silently misplace every label.
+    """
+    if mask.shape == tuple(shape):
+        return mask
+    (h, w), (H, W) = mask.shape, shape
+    if abs((w / h) / (W / H) - 1.0) > max_aspect_error:
+        raise ValueError(f"{name}: mask {w}x{h} and image {W}x{H} differ in aspect ratio; a resize would misplace "
+                         f"the labels (crop the mask to the image first)")
+    return cv2.resize(mask.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
 
 
 def load_folder_pair(images: Path, masks: Path, fov: Path | None = None, *, group: str = "") -> list[Sample]:
-    """Load every image of ``images`` with its mask in ``masks`` (and FOV mask in ``fov``), paired by file name.
-
-    Files pair on the first number in their names (DRIVE: ``21_training.tif`` / ``21_manual1.gif`` /
-    ``21_training_mask.gif``), or on the stem without a ``_mask``/``_manual1``/``_gt`` suffix.
+    """Load every image of ``images`` with its mask in ``masks`` (and FOV mask in ``fov``), paired by
+    ``pair_files`` (full file stem). Masks / FOV masks at another resolution than their image are resized to it
+    (nearest neighbour, ``fit_mask``).
 
     Raises:
-        FileNotFoundError: a folder is missing or empty, or an image has no mask.
+        FileNotFoundError: a folder is missing or empty.
+        PairingError: duplicates or orphans (all listed).
+        ValueError: a mask's aspect ratio differs from its image's.
     """
-    for d in (images, masks) + ((fov,) if fov else ()):
-        if not Path(d).is_dir():
-            raise FileNotFoundError(f"not a folder: {d}")
-    imgs = _list_images(images)
-    if not imgs:
-        raise FileNotFoundError(f"no images in {images}")
-    mask_by_key = {_key(p): p for p in _list_images(masks)}
-    fov_by_key = {_key(p): p for p in _list_images(fov)} if fov else {}
     out = []
-    for p in imgs:
-        k = _key(p)
-        if k not in mask_by_key:
-            raise FileNotFoundError(f"no mask for {p.name} in {masks}")
-        image = read_image(p)
-        mask = read_mask(mask_by_key[k])
-        if mask.shape != image.shape[:2]:
-            raise ValueError(f"{p.name}: mask {mask.shape} does not match image {image.shape[:2]}")
-        if fov:
-            if k not in fov_by_key:
-                raise FileNotFoundError(f"no FOV mask for {p.name} in {fov}")
-            f = read_mask(fov_by_key[k])
-        else:
-            f = np.ones_like(mask)
-        out.append(Sample(name=p.stem, image=image, mask=mask, fov=f, group=group))
+    for ip, mp, fp in pair_files(images, masks, fov):
+        image = read_image(ip)
+        mask = fit_mask(read_mask(mp), image.shape[:2], name=mp.name)
+        f = fit_mask(read_mask(fp), image.shape[:2], name=fp.name) if fp else np.ones_like(mask)
+        out.append(Sample(name=ip.stem, image=image, mask=mask, fov=f, group=group))
     return out
+
+
+def is_flat_folder(root: Path) -> bool:
+    """True when ``root`` holds ``images/`` and ``masks/`` itself (one sequence, no fold sub-folders)."""
+    return (Path(root) / "images").is_dir() and (Path(root) / "masks").is_dir()
+
+
+def load_flat_folder(root: Path) -> list[Sample]:
+    """``root/images`` + ``root/masks`` (+ optional ``root/fov``): one recording, group ""."""
+    root = Path(root)
+    fov = root / "fov" if (root / "fov").is_dir() else None
+    return load_folder_pair(root / "images", root / "masks", fov)
+
+
+# -------------------------------------------------------------------------------------------- time-ordered folds
+def time_key(name: str) -> tuple:
+    """Natural sort key of a frame name (digit runs compare as numbers: ``f9`` before ``f10``); the time order of
+    frames whose names carry their frame number or time stamp, zero-padded or not."""
+    return tuple((0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.findall(r"\d+|\D+", name))
+
+
+def time_ordered_folds(names: Sequence[str], k: int, *, gap: int = 1) -> list[tuple[list[int], list[int]]]:
+    """k-fold split of one recording that keeps time order: (train indices, validation indices) per fold.
+
+    Frames are sorted by ``time_key`` of their names and cut into ``k`` contiguous blocks (sizes differ by at most
+    one); block i validates fold i. Training takes every other frame except the ``gap`` frames on either side of
+    the block, so no validation frame has a training neighbour closer than ``gap + 1`` positions in time.
+
+    Raises:
+        ValueError: k < 2, gap < 0, or too few frames for k blocks with training frames left.
+    """
+    n = len(names)
+    if k < 2:
+        raise ValueError(f"time-ordered folds need k >= 2, got {k}")
+    if gap < 0:
+        raise ValueError(f"gap must be >= 0, got {gap}")
+    if n < k:
+        raise ValueError(f"{n} frames cannot make {k} time-ordered folds")
+    order = sorted(range(n), key=lambda i: time_key(names[i]))
+    bounds = np.linspace(0, n, k + 1).round().astype(int)
+    folds = []
+    for b in range(k):
+        lo, hi = int(bounds[b]), int(bounds[b + 1])
+        val = [order[j] for j in range(lo, hi)]
+        train = [order[j] for j in range(n) if j < lo - gap or j >= hi + gap]
+        if not train:
+            raise ValueError(f"fold {b}: no training frames left with {k} folds and gap {gap} over {n} frames")
+        folds.append((train, val))
+    return folds
 
 
 def load_drive(root: Path, split: Literal["training", "test"]) -> list[Sample]:
@@ -206,71 +324,3 @@ def normalise(image: np.ndarray, norm: Normalisation, fov: np.ndarray | None = N
     if fov is not None:
         x = x * fov[None]
     return np.ascontiguousarray(x, dtype=np.float32)
-
-
-# ------------------------------------------------------------------------------------------------------ sampler
-class PatchSampler:
-    """Random square patches with vessel-biased centres and flip/rotate augmentation.
-
-    A fraction ``fg_fraction`` of patches is centred on a random vessel pixel, the rest on a random FOV pixel, so
-    thin vessels (a few % of pixels) are seen often without losing the background's variety. Images are reflect-
-    padded by half a patch so any pixel can be a centre.
-
-    Args:
-        inputs: per image (C, H, W) float32 normalised inputs.
-        masks, fovs: per image (H, W) bool.
-        patch: patch side, px.
-        fg_fraction: share of vessel-centred patches.
-        seed: the sampler's own generator seed.
-    """
-
-    def __init__(self, inputs: Sequence[np.ndarray], masks: Sequence[np.ndarray], fovs: Sequence[np.ndarray], *,
-                 patch: int = 128, fg_fraction: float = 0.5, seed: int = 0) -> None:
-        if not inputs:
-            raise ValueError("no training images")
-        self.patch = patch
-        self.fg_fraction = fg_fraction
-        self.rng = np.random.default_rng(seed)
-        h = patch // 2
-        pad = ((h, patch - h), (h, patch - h))
-        self.x = [np.pad(a, ((0, 0),) + pad, mode="reflect") for a in inputs]
-        self.y = [np.pad(m, pad, mode="constant") for m in masks]
-        self.f = [np.pad(f, pad, mode="constant") for f in fovs]
-        self.fg = [np.flatnonzero(m) for m in masks]
-        self.all = [np.flatnonzero(f) for f in fovs]
-        self.widths = [m.shape[1] for m in masks]
-
-    def sample(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Draw ``n`` patches: inputs (n, C, p, p) float32, targets (n, 1, p, p) float32, weights (n, 1, p, p)
-        float32 (1 inside the FOV, else 0)."""
-        p = self.patch
-        c = self.x[0].shape[0]
-        xs = np.empty((n, c, p, p), np.float32)
-        ys = np.empty((n, 1, p, p), np.float32)
-        ws = np.empty((n, 1, p, p), np.float32)
-        imgs = self.rng.integers(0, len(self.x), n)
-        fg = self.rng.random(n) < self.fg_fraction
-        ops = self.rng.integers(0, 8, n)
-        for i in range(n):
-            k = imgs[i]
-            pool = self.fg[k] if fg[i] and self.fg[k].size else self.all[k]
-            idx = pool[self.rng.integers(0, pool.size)]
-            r, q = divmod(int(idx), self.widths[k])  # centre in the unpadded image = top-left in the padded one
-            xs[i] = _aug(self.x[k][:, r:r + p, q:q + p], ops[i])
-            ys[i, 0] = _aug(self.y[k][r:r + p, q:q + p], ops[i])
-            ws[i, 0] = _aug(self.f[k][r:r + p, q:q + p], ops[i])
-        return xs, ys, ws
-
-    def batches(self, n_patches: int, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        done = 0
-        while done < n_patches:
-            b = min(batch, n_patches - done)
-            yield self.sample(b)
-            done += b
-
-
-def _aug(a: np.ndarray, op: int) -> np.ndarray:
-    """One of the 8 dihedral transforms (rotations by 90 degrees, with or without a flip) on the last two axes."""
-    if op & 4:
-        a = a[..., ::-1]
-    return np.rot90(a, k=op & 3, axes=(-2, -1))

@@ -1,7 +1,9 @@
 """Training and sliding-window inference of the segmentation networks (the paper's protocol, Sec. III-A).
 
 Protocol: 128x128 patches, batch 64, a validation split of 10 % of the training images, early stopping on the
-validation Dice, loss = soft Dice + binary cross-entropy inside the FOV, AdamW with a one-cycle schedule. On a
+validation Dice, loss = soft Dice + binary cross-entropy inside the FOV, AdamW with a one-cycle schedule.
+Data, augmentation and patch sampling are MONAI's (``CacheDataset`` + ``DataLoader`` over the transforms of
+``augment.py``), the loss is MONAI's ``DiceCELoss`` and the validation score MONAI's ``DiceMetric``. On a
 CPU with bf16 support (AMX / AVX512-BF16) training runs under ``torch.autocast("cpu", torch.bfloat16)``, about 3x
 faster than fp32 on this machine's Xeon; the weights stay fp32.
 
@@ -18,7 +20,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import cv2
 import numpy as np
@@ -26,8 +28,9 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict
 
-from pipeline.evaluation.segmentation_eval import SegmentationEvaluator, confusion
-from pipeline.seg.data import Normalisation, PatchSampler, Sample, in_channels, normalise
+from pipeline.evaluation.segmentation_eval import SegmentationEvaluator
+from pipeline.seg.augment import EndoscopyAugment, Preset, sample_item, training_transforms
+from pipeline.seg.data import Normalisation, Sample, in_channels, normalise, time_key
 from pipeline.seg.models import ModelConfig, ModelName, build_model, needs_fixed_size
 
 CHECKPOINT_VERSION = 1
@@ -62,6 +65,20 @@ class TrainConfig(BaseModel):
     """Share of patches centred on a vessel pixel (vessel-biased sampling)."""
     intensity_jitter: float = 0.15
     """Random per-patch gain 1 +- j and offset +- j on the normalised input (0 = off)."""
+    augment: Preset = "dihedral"
+    """Augmentation preset (``augment.py``): "dihedral" (flips and quarter turns + jitter: the protocol of the
+    shipped simulator / DRIVE weights) or "endoscopy" (+ rotation, scale, highlights, haze, lighting, colour,
+    blur, noise)."""
+    endoscopy: EndoscopyAugment = EndoscopyAugment()
+    """Probabilities and ranges of the "endoscopy" preset."""
+    crops_per_image: int = 4
+    """Patches cut from one augmented image (MONAI ``RandCropByPosNegLabeld`` ``num_samples``); ``batch`` must
+    be a multiple of it."""
+    val_split: Literal["random", "time"] = "random"
+    """How the validation images are chosen: "random" (seeded; independent images: DRIVE, simulated videos) or
+    "time" (the latest frames by name order, ``gap`` frames apart from training: frames of one recording)."""
+    gap: int = 1
+    """Frames left out between training and validation frames with ``val_split = "time"``."""
     bf16: bool = True
     """bf16 autocast for the forward pass where the device supports it."""
     seed: int = 0
@@ -89,6 +106,8 @@ class TrainResult:
     """Probability threshold that maximised the validation Dice (0.5 without tuning or validation images)."""
     tuned_val_dice: float = float("nan")
     """Validation Dice at ``threshold``."""
+    step0_loss: float = float("nan")
+    """Loss of the first batch before any update (with ``init_state``: the initial weights' loss on it)."""
     seconds: float = 0.0
 
 
@@ -117,13 +136,18 @@ def seed_everything(seed: int, threads: int) -> None:
 
 # ----------------------------------------------------------------------------------------------------- losses
 def dice_bce_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Soft Dice (over the whole batch) + BCE, both restricted to ``weight`` > 0 pixels. All (B, 1, H, W)."""
-    logits = logits.float()
-    bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum") / weight.sum().clamp(min=1)
-    p = torch.sigmoid(logits) * weight
-    t = target * weight
-    dice = 1.0 - (2.0 * (p * t).sum() + 1.0) / (p.sum() + t.sum() + 1.0)
-    return dice + bce
+    """MONAI ``DiceCELoss`` (soft Dice over the whole batch + binary cross-entropy) restricted to ``weight`` > 0
+    pixels. All (B, 1, H, W).
+
+    Pixels outside the weight get a logit of -1e4 and a target of 0: they add nothing to the Dice terms and a
+    cross-entropy of exactly 0 with no gradient, so only the FOV trains the network (the cross-entropy mean is
+    then over all pixels, a constant factor for a fixed FOV share)."""
+    from monai.losses import DiceCELoss
+
+    inside = weight > 0
+    logits = torch.where(inside, logits.float(), torch.full_like(logits, -1e4, dtype=torch.float32))
+    target = torch.where(inside, target.float(), torch.zeros_like(target, dtype=torch.float32))
+    return DiceCELoss(sigmoid=True, batch=True, smooth_nr=1.0, smooth_dr=1.0)(logits, target)
 
 
 # -------------------------------------------------------------------------------------------------- inference
@@ -207,13 +231,52 @@ def predict_frame(model: torch.nn.Module, image: np.ndarray, fov: np.ndarray | N
 
 
 # ----------------------------------------------------------------------------------------------------- train
-def split_validation(samples: Sequence[Sample], fraction: float, seed: int) -> tuple[list[Sample], list[Sample]]:
-    """Hold out ``round(fraction * n)`` images (at least 1 when n >= 2) chosen by ``seed``: (train, val)."""
+def split_validation(samples: Sequence[Sample], fraction: float, seed: int, *, time_ordered: bool = False,
+                     gap: int = 1) -> tuple[list[Sample], list[Sample]]:
+    """Hold out ``round(fraction * n)`` images (at least 1 when n >= 2): (train, val).
+
+    ``time_ordered=False``: chosen by ``seed`` (independent images). ``time_ordered=True``: the latest frames by
+    name order (``data.time_key``), and the ``gap`` frames just before them go to neither side, so no training
+    frame is a close neighbour in time of a validation frame (frames of one recording)."""
     n = len(samples)
     n_val = max(1, int(round(fraction * n))) if n >= 2 and fraction > 0 else 0
+    if time_ordered:
+        order = sorted(range(n), key=lambda i: time_key(samples[i].name))
+        if n_val and n - n_val - gap < 1:
+            raise ValueError(f"{n} frames: no training frames left after {n_val} validation frames and gap {gap}")
+        val = order[n - n_val:] if n_val else []
+        train_idx = order[: max(n - n_val - gap, 0)] if n_val else order
+        return [samples[i] for i in sorted(train_idx)], [samples[i] for i in sorted(val)]
     order = np.random.default_rng(seed).permutation(n)
     val = sorted(order[:n_val].tolist())
     return [samples[i] for i in range(n) if i not in val], [samples[i] for i in val]
+
+
+def patch_loader(samples: Sequence[Sample], cfg: TrainConfig):
+    """MONAI ``DataLoader`` of one epoch of training patches (``augment.training_transforms``): batches of
+    ``cfg.batch`` patches, ``cfg.crops_per_image`` from each augmented image; ``cfg.patches_per_epoch`` in all.
+    Seeded by ``cfg.seed`` (the image order and every random transform).
+
+    Yields dicts with image (B, C, p, p), label and fov (B, 1, p, p) float32 tensors."""
+    from monai.data import CacheDataset, DataLoader
+
+    if not samples:
+        raise ValueError("no training images")
+    if cfg.batch % cfg.crops_per_image:
+        raise ValueError(f"batch {cfg.batch} is not a multiple of crops_per_image {cfg.crops_per_image}")
+    n_items = math.ceil(cfg.patches_per_epoch / cfg.crops_per_image)
+    items = [sample_item(s.image, s.mask, s.fov) for s in samples]
+    transform = training_transforms(preset=cfg.augment, normalisation=cfg.normalisation, patch=cfg.patch,
+                                    fg_fraction=cfg.fg_fraction, crops=cfg.crops_per_image,
+                                    jitter=cfg.intensity_jitter, endoscopy=cfg.endoscopy, seed=cfg.seed)
+    # The deterministic prefix (normalisation, padding, for the "dihedral" preset) is computed once per image;
+    # an epoch draws n_items images with replacement.
+    ds = CacheDataset(items, transform=transform, num_workers=0, progress=False, copy_cache=True)
+    sampler = torch.utils.data.RandomSampler(ds, replacement=True, num_samples=n_items,
+                                             generator=torch.Generator().manual_seed(cfg.seed))
+    # MONAI's DataLoader re-seeds the transforms from this generator (the global torch RNG without one)
+    return DataLoader(ds, batch_size=cfg.batch // cfg.crops_per_image, sampler=sampler, num_workers=0,
+                      generator=torch.Generator().manual_seed(cfg.seed + 1))
 
 
 def train(samples: Sequence[Sample], cfg: TrainConfig, *, device: torch.device | None = None,
@@ -230,8 +293,6 @@ def train(samples: Sequence[Sample], cfg: TrainConfig, *, device: torch.device |
         init_state: start from these weights (a ``load_checkpoint(...).model.state_dict()`` of the same network)
             instead of the seeded initialisation: fine-tuning / a further training cycle.
     """
-    from tqdm import tqdm
-
     device = device or torch.device("cuda" if torch.cuda.is_available() else "cpu")
     seed_everything(cfg.seed, cfg.threads)
     use_bf16 = cfg.bf16 and bf16_supported(device)
@@ -240,14 +301,34 @@ def train(samples: Sequence[Sample], cfg: TrainConfig, *, device: torch.device |
     if init_state is not None:
         model.load_state_dict(init_state)
 
-    train_s, val_s = split_validation(samples, cfg.val_fraction, cfg.seed)
+    train_s, val_s = split_validation(samples, cfg.val_fraction, cfg.seed, time_ordered=cfg.val_split == "time",
+                                      gap=cfg.gap)
     train_s = [rescale_sample(s, cfg.input_scale) for s in train_s]
-    x_train = [normalise(s.image, cfg.normalisation, s.fov) for s in train_s]
-    sampler = PatchSampler(x_train, [s.mask for s in train_s], [s.fov for s in train_s], patch=cfg.patch,
-                           fg_fraction=cfg.fg_fraction, seed=cfg.seed)
-    jitter_rng = np.random.default_rng(cfg.seed + 1)
+    with _no_meta():
+        return _train_loop(model, train_s, val_s, cfg, device=device, use_bf16=use_bf16, progress=progress, log=log,
+                           max_steps=max_steps)
 
-    steps_per_epoch = math.ceil(cfg.patches_per_epoch / cfg.batch)
+
+@contextlib.contextmanager
+def _no_meta():
+    """MONAI transforms without MetaTensor bookkeeping (3-4x faster on small patches); restored afterwards."""
+    from monai.data import get_track_meta, set_track_meta
+
+    before = get_track_meta()
+    set_track_meta(False)
+    try:
+        yield
+    finally:
+        set_track_meta(before)
+
+
+def _train_loop(model, train_s, val_s, cfg: TrainConfig, *, device, use_bf16: bool, progress: bool, log,
+                max_steps: int | None) -> TrainResult:
+    from tqdm import tqdm
+
+    loader = patch_loader(train_s, cfg)
+
+    steps_per_epoch = len(loader)
     total_steps = steps_per_epoch * cfg.epochs
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total_steps, pct_start=0.1)
@@ -259,18 +340,15 @@ def train(samples: Sequence[Sample], cfg: TrainConfig, *, device: torch.device |
         model.train()
         te = time.perf_counter()
         losses = []
-        bar = tqdm(sampler.batches(cfg.patches_per_epoch, cfg.batch), total=steps_per_epoch, disable=not progress,
+        bar = tqdm(loader, total=steps_per_epoch, disable=not progress,
                    desc=f"{cfg.model} epoch {epoch}/{cfg.epochs}", leave=False, dynamic_ncols=True)
-        for xb, yb, wb in bar:
-            if cfg.intensity_jitter:
-                j = cfg.intensity_jitter
-                gain = jitter_rng.uniform(1 - j, 1 + j, (len(xb), 1, 1, 1)).astype(np.float32)
-                bias = jitter_rng.uniform(-j, j, (len(xb), 1, 1, 1)).astype(np.float32)
-                xb = xb * gain + bias
-            x, y, w = (torch.from_numpy(a).to(device) for a in (xb, yb, wb))
+        for batch in bar:
+            x, y, w = (batch[k].to(device) for k in ("image", "label", "fov"))
             with autocast(device, use_bf16):
                 logits = model(x)
             loss = dice_bce_loss(logits, y, w)
+            if step == 0:
+                result.step0_loss = float(loss.detach())
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -286,8 +364,9 @@ def train(samples: Sequence[Sample], cfg: TrainConfig, *, device: torch.device |
         rec = {"epoch": epoch, "loss": float(np.mean(losses)), "val_dice": val_dice,
                "seconds": time.perf_counter() - te, "lr": float(opt.param_groups[0]["lr"])}
         result.history.append(rec)
-        improved = not val_s or (np.isfinite(val_dice) and (not np.isfinite(result.best_val_dice)
-                                                            or val_dice > result.best_val_dice))
+        # NaN = every validation mask empty: nothing to select on, the latest weights win
+        improved = not val_s or not np.isfinite(val_dice) or not np.isfinite(result.best_val_dice) \
+            or val_dice > result.best_val_dice
         if improved:
             result.best_val_dice, result.best_epoch, since_best = val_dice, epoch, 0
             best_state = copy.deepcopy(model.state_dict())
@@ -312,41 +391,48 @@ def train(samples: Sequence[Sample], cfg: TrainConfig, *, device: torch.device |
 THRESHOLDS = np.round(np.arange(0.20, 0.8001, 0.02), 2)
 
 
+def _val_probabilities(model, val_s, cfg: TrainConfig, use_bf16: bool, device) -> list[np.ndarray]:
+    model.eval()
+    out = [predict_frame(model, s.image, s.fov, normalisation=cfg.normalisation, input_scale=cfg.input_scale,
+                         roi=cfg.patch, overlap=cfg.val_overlap, bf16=use_bf16, device=device,
+                         whole=not needs_fixed_size(cfg.model)) for s in val_s]
+    return out
+
+
+def mean_dice(probs: Sequence[np.ndarray], samples: Sequence[Sample], threshold: float = 0.5) -> float:
+    """Mean over images of MONAI's ``DiceMetric`` of ``probs >= threshold`` against each sample's mask, inside
+    its FOV (pixels outside count as background in both). Images whose mask is empty are left out (NaN)."""
+    from monai.metrics import DiceMetric
+
+    metric = DiceMetric(include_background=True, reduction="mean", ignore_empty=True)
+    for p, s in zip(probs, samples):
+        pred = torch.from_numpy(((p >= threshold) & s.fov)[None, None].astype(np.float32))
+        truth = torch.from_numpy((s.mask & s.fov)[None, None].astype(np.float32))
+        metric(pred, truth)
+    return float(metric.aggregate().item())
+
+
 def _tune_threshold(model, val_s, cfg: TrainConfig, use_bf16: bool, device) -> tuple[float, float]:
-    """(threshold, pooled validation Dice at it) over ``THRESHOLDS``; ties go to the one nearest 0.5."""
-    counts = np.zeros((len(THRESHOLDS), 3), np.int64)  # tp, fp, fn
-    for s in val_s:
-        p = predict_frame(model, s.image, s.fov, normalisation=cfg.normalisation, input_scale=cfg.input_scale,
-                          roi=cfg.patch, overlap=cfg.val_overlap, bf16=use_bf16, device=device,
-                          whole=not needs_fixed_size(cfg.model))[s.fov]
-        t = s.mask[s.fov]
-        for i, thr in enumerate(THRESHOLDS):
-            m = p >= thr
-            tp = int(np.count_nonzero(m & t))
-            counts[i] += (tp, int(np.count_nonzero(m)) - tp, int(np.count_nonzero(t)) - tp)
-    dice = 2 * counts[:, 0] / np.maximum(2 * counts[:, 0] + counts[:, 1] + counts[:, 2], 1)
+    """(threshold, mean validation Dice at it) over ``THRESHOLDS``; ties go to the one nearest 0.5."""
+    probs = _val_probabilities(model, val_s, cfg, use_bf16, device)
+    dice = [mean_dice(probs, val_s, float(t)) for t in THRESHOLDS]
+    dice = [d if np.isfinite(d) else -1.0 for d in dice]
     best = max(range(len(THRESHOLDS)), key=lambda i: (round(float(dice[i]), 6), -abs(THRESHOLDS[i] - 0.5)))
     return float(THRESHOLDS[best]), float(dice[best])
 
 
 def _validate(model, val_s, cfg: TrainConfig, use_bf16: bool, device) -> float:
-    model.eval()
-    counts = np.zeros(4, np.int64)
-    for s in val_s:
-        p = predict_frame(model, s.image, s.fov, normalisation=cfg.normalisation, input_scale=cfg.input_scale,
-                          roi=cfg.patch, overlap=cfg.val_overlap, bf16=use_bf16, device=device,
-                          whole=not needs_fixed_size(cfg.model))
-        counts += np.array(confusion(p >= 0.5, s.mask, fov=s.fov), np.int64)
+    d = mean_dice(_val_probabilities(model, val_s, cfg, use_bf16, device), val_s)
     model.train()
-    tp, fp, _, fn = (int(c) for c in counts)
-    return 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else 1.0
+    return d
 
 
 # ------------------------------------------------------------------------------------------------ evaluation
 @dataclass
 class EvalResult:
     metrics: dict[str, Any]
-    """``SegmentationEvaluator.aggregate()`` plus ``ms_per_frame`` (mean over images) and ``ms_per_frame_std``."""
+    """``SegmentationEvaluator.aggregate()`` plus ``ms_per_frame`` (mean over images), ``ms_per_frame_std`` and
+    ``per_image`` (``[{"name", "dice"}]`` in the order of the samples)."""
     probabilities: list[np.ndarray] | None = None
 
 
@@ -360,7 +446,7 @@ def evaluate(model: torch.nn.Module, samples: Sequence[Sample], *, normalisation
     if needs_fixed_size(model_name):
         whole = False
     metric = SegmentationEvaluator(threshold=threshold)
-    times, probs = [], []
+    times, probs, per = [], [], []
     model.eval()
     for i, s in enumerate(samples):
         t = time.perf_counter()
@@ -369,12 +455,14 @@ def evaluate(model: torch.nn.Module, samples: Sequence[Sample], *, normalisation
         dt = (time.perf_counter() - t) * 1e3
         if i > 0 or len(samples) == 1:
             times.append(dt)
-        metric.update(p, s.mask, s.fov)
+        row = metric.update(p, s.mask, s.fov)
+        per.append({"name": s.name, "dice": float(row["dice"])})
         if keep:
             probs.append(p)
     m = metric.aggregate()
     m["ms_per_frame"] = float(np.mean(times)) if times else float("nan")
     m["ms_per_frame_std"] = float(np.std(times)) if times else float("nan")
+    m["per_image"] = per
     return EvalResult(metrics=m, probabilities=probs if keep else None)
 
 
