@@ -47,7 +47,8 @@ def _train_config(args: argparse.Namespace, *, kind: str, init=None, image_width
         net["strides"] = (2,) * (len(net["channels"]) - 1)
     if args.res_units is not None:
         net["num_res_units"] = args.res_units
-    over: dict[str, Any] = {"model": args.model, "net": ModelConfig(**net), "seed": args.seed, "threads": args.threads}
+    over: dict[str, Any] = {"model": args.model or "unet", "net": ModelConfig(**net), "seed": args.seed,
+                            "threads": args.threads}
     for k in ("epochs", "patches_per_epoch", "patience", "lr", "batch", "patch", "fg_fraction", "normalisation",
               "input_scale", "val_fraction", "augment", "crops_per_image", "gap"):
         v = getattr(args, k, None)
@@ -76,9 +77,6 @@ def _train_config(args: argparse.Namespace, *, kind: str, init=None, image_width
         if not image_width:
             raise SystemExit("safear seg train: --input-width needs training images of one width; use --input-scale")
         over["input_scale"] = args.input_width / image_width
-    over.setdefault("model", "unet")
-    if over.get("model") is None:
-        over["model"] = "unet"
     if args.no_bf16:
         over["bf16"] = False
     return TrainConfig(**over)

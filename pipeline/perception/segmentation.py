@@ -35,7 +35,8 @@ class SegmentationConfig(BaseModel):
     """Remove connected components smaller than this (px at working resolution)."""
     unet_weights: str = ""
     """UNet checkpoint (``safear seg train --out``, .pt); empty = the shipped simulator UNet
-    (pipeline/perception/weights/unet_sim.pt); a bare file name is looked up in that folder."""
+    (pipeline/perception/weights/unet_sim.pt); a bare file name is looked up in that folder: "unet_invivo.pt" =
+    the shipped UNet fine-tuned on real in-vivo da Vinci frames (one operation; docs/segmentation.md)."""
     unet_backend: Backend = "auto"
     """UNet inference engine: "auto" (CUDA when present, else ONNX Runtime), "onnx", "torch_bf16", "torch"."""
     unet_input_width: InputWidth = 0

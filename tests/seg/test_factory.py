@@ -67,3 +67,15 @@ def test_bare_file_name_resolves_into_the_weights_folder():
     assert resolve_weights("") == DEFAULT_WEIGHTS
     if DEFAULT_WEIGHTS.is_file():
         assert resolve_weights(DEFAULT_WEIGHTS.name) == WEIGHTS_DIR / DEFAULT_WEIGHTS.name
+
+
+def test_config_can_name_the_shipped_invivo_weights():
+    """``[segmentation] unet_weights = "unet_invivo.pt"`` picks the shipped in-vivo UNet; the default stays the
+    simulator's."""
+    from pipeline.perception.unet_segmenter import DEFAULT_WEIGHTS, WEIGHTS_DIR
+
+    assert SegmentationConfig().unet_weights == "" and DEFAULT_WEIGHTS.name == "unet_sim.pt"
+    cfg = SegmentationConfig(method="unet", unet_weights="unet_invivo.pt", unet_backend="onnx")
+    seg = make_segmenter(cfg, device="cpu")
+    assert seg.weights == WEIGHTS_DIR / "unet_invivo.pt" and seg.model is None  # shipped ONNX twin, no torch
+    assert seg.input_width == 256
