@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.distance.capsule import DistanceConfig
 from pipeline.perception.disparity import DisparityConfig
@@ -26,6 +26,11 @@ from pipeline.sources.ros_common import RosConfig
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "config.toml"
 
+SECRET = {"secret": True}
+"""Field marker (``Field(..., json_schema_extra=SECRET)``) of a config value that may carry a credential
+(tokens, database URLs with passwords). ``config_snapshot`` / ``redact_secrets`` hide every marked field."""
+REDACTED = "<redacted>"
+
 
 class ServerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -37,7 +42,7 @@ class ServerConfig(BaseModel):
     jpeg_quality: int = 80
     stale_ms: float = 200.0
     """The page shows NO DATA when the newest frame is older than this."""
-    token: str = ""
+    token: str = Field("", json_schema_extra={"secret": True})
     """Bearer token for state-changing endpoints; generated at start when empty and host is exposed."""
     source_process: bool = True
     """``safear serve`` and ``safear run`` render the simulator in a process of its own
@@ -48,7 +53,8 @@ class ServerConfig(BaseModel):
 
 class StudyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    database_url: str = "sqlite:///safear_study.db"
+    database_url: str = Field("sqlite:///safear_study.db", json_schema_extra={"secret": True})
+    """SQLAlchemy URL of the study store (a PostgreSQL URL carries its password: secret)."""
     collision_threshold_m: float = 0.005
     collision_min_s: float = 1.0
     risk_m: float = 0.03
@@ -139,3 +145,50 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         )
         where = f" in {path}" if path else ""
         raise ConfigError(f"invalid configuration{where}: {problems}") from exc
+
+
+# ---------------------------------------------------------------------------------------- secrets
+
+
+def secret_paths(model: type[BaseModel] | None = None) -> frozenset[tuple[str, ...]]:
+    """The key paths (e.g. ``("study", "database_url")``) of every field marked ``SECRET``, recursively."""
+    model = SafeARConfig if model is None else model
+    out: set[tuple[str, ...]] = set()
+    for name, info in model.model_fields.items():
+        extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+        if extra.get("secret"):
+            out.add((name,))
+        sub = info.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            out.update((name, *p) for p in secret_paths(sub))
+    return frozenset(out)
+
+
+def redact_secrets(snapshot: Any, model: type[BaseModel] | None = None) -> Any:
+    """A copy of a config dump (``SafeARConfig.model_dump`` shape, or a dict holding one under ``config``)
+    with every ``SECRET`` field replaced by ``REDACTED`` (empty values stay empty). The one rule every config
+    snapshot goes through, whoever made it (the console, the demo, a remote client)."""
+    import copy
+
+    paths = secret_paths(model)
+    out = copy.deepcopy(snapshot)
+
+    def scrub(node: Any, depth: int) -> None:
+        if not isinstance(node, dict) or depth > 4:
+            return
+        for path in paths:
+            parent = node
+            for key in path[:-1]:
+                parent = parent.get(key) if isinstance(parent, dict) else None
+            if isinstance(parent, dict) and parent.get(path[-1]) not in (None, ""):
+                parent[path[-1]] = REDACTED
+        for value in node.values():  # a snapshot nested in a wrapper ({"config": {...}, ...})
+            scrub(value, depth + 1)
+
+    scrub(out, 0)
+    return out
+
+
+def config_snapshot(cfg: BaseModel) -> dict[str, Any]:
+    """``cfg`` as JSON-ready data with every secret redacted: what a study session stores as its config."""
+    return redact_secrets(cfg.model_dump(mode="json"), type(cfg))

@@ -26,7 +26,7 @@ from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, W
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -35,6 +35,7 @@ from server import build_web
 from server.auth import AuthPolicy, make_policy, require_token
 from server.engine import STREAMS, FramePacket, LoopStopped, PerceptionLoop, pack_frame
 from server.sessions import SessionError, SessionSink
+from server.study.subject_id import SUBJECT_ID_RULE, check_subject_id
 
 log = logging.getLogger("safear.app")
 
@@ -52,9 +53,9 @@ class _Strict(BaseModel):
 
 
 class SessionStart(_Strict):
-    subject_id: Annotated[
-        str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-    ] = Field(description="Pseudonymous subject ID: letters, digits, '_', '.', '-'")
+    subject_id: Annotated[str, StringConstraints(strip_whitespace=True), AfterValidator(check_subject_id)] = Field(
+        description=f"Pseudonymous subject ID: {SUBJECT_ID_RULE}"
+    )
     modality: Literal["control", "ar"]
     round: Annotated[int, Field(ge=1, le=1000, strict=True)]
 
@@ -85,10 +86,9 @@ def _dumps(obj: Any) -> str:
 
 
 def _config_snapshot(cfg: SafeARConfig) -> dict:
-    snap = cfg.model_dump(mode="json")
-    if snap.get("server", {}).get("token"):
-        snap["server"]["token"] = "<redacted>"
-    return snap
+    from pipeline.config import config_snapshot  # every SECRET-marked field redacted (one rule)
+
+    return config_snapshot(cfg)
 
 
 def _engine_brief(loop: PerceptionLoop) -> dict[str, Any]:

@@ -37,7 +37,7 @@ import numpy as np
 
 from pipeline.config import SafeARConfig
 from pipeline.types import FrameResult, InstrumentDistance, Status, StereoFrame
-from server.sessions import SessionManager
+from server.sessions import INPUT_MISSING, SessionManager
 
 log = logging.getLogger("safear.engine")
 
@@ -63,7 +63,7 @@ LoopState = Literal["starting", "running", "paused", "ended", "error", "stopped"
 """``starting``: the first source is being opened; ``ended``: the source has no more frames; ``error``: no
 source could be opened, or the open one failed (see ``status()["last_error"]``)."""
 
-_INPUT_MISSING = Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT | Status.STALE
+_INPUT_MISSING = INPUT_MISSING  # server.sessions holds the rule (the study's metrics use it too)
 
 
 def pack_frame(stream: str, packet: "FramePacket", jpeg: bytes, *, send_wall_s: float) -> bytes:

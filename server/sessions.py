@@ -17,7 +17,31 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
-from pipeline.types import FrameResult
+import numpy as np
+
+from pipeline.types import FrameResult, Status
+
+INPUT_MISSING = Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT | Status.STALE
+"""Flags under which the console shows NO DATA on both gauges (a distance is never shown for a frame with
+missing, corrupt or stale inputs), whatever distance the pipeline computed."""
+KINEMATICS_MISSING: dict[str, Status] = {
+    "psm1": Status.PSM1_KINEMATICS_MISSING,
+    "psm2": Status.PSM2_KINEMATICS_MISSING,
+}
+
+
+def no_data_flags(instrument: str) -> Status:
+    """The status flags under which ``instrument``'s gauge shows NO DATA (``engine.instrument_json`` and the
+    study's metrics both use this: the one rule of what the subject could see)."""
+    return INPUT_MISSING | KINEMATICS_MISSING[instrument]
+
+
+def shown_mask(distance_m: np.ndarray, status: np.ndarray, instrument: str) -> np.ndarray:
+    """(N,) bool: the console showed ``instrument``'s distance on that frame (known and not under
+    ``no_data_flags``). Args: (N,) distances in m (NaN unknown) and (N,) ``Status`` ints."""
+    d = np.asarray(distance_m, dtype=np.float64)
+    st = np.asarray(status, dtype=np.int64)
+    return np.isfinite(d) & ((st & int(no_data_flags(instrument))) == 0)
 
 Modality = Literal["control", "ar"]
 """Control: the surgeon sees the plain endoscope image (no overlay, no gauges); AR: overlay and gauges.
@@ -137,8 +161,22 @@ class SessionManager:
         self._lock = threading.Lock()
         self._active: ActiveSession | None = None
         self.frames_recorded = 0
-        self.sink_errors = 0
+        self._call_errors = 0
         self.last_sink_error: str | None = None
+
+    def _health(self) -> dict[str, Any]:
+        probe = getattr(self._sink, "health", None)
+        if not callable(probe):
+            return {}
+        try:
+            return dict(probe())
+        except Exception as exc:  # the probe must not break /api/state
+            return {"errors": 1, "last_error": f"health: {type(exc).__name__}: {exc}"}
+
+    @property
+    def sink_errors(self) -> int:
+        """Failed sink calls here plus the errors the sink reports itself (``health()["errors"]``)."""
+        return self._call_errors + int(self._health().get("errors", 0) or 0)
 
     @property
     def sink(self) -> SessionSink:
@@ -188,7 +226,7 @@ class SessionManager:
             self._sink.record_frame(active.id, result)
             self.frames_recorded += 1
         except Exception as exc:  # a broken sink must not stop the loop
-            self.sink_errors += 1
+            self._call_errors += 1
             self.last_sink_error = f"record_frame: {type(exc).__name__}: {exc}"
 
     def log_event(self, kind: str, detail: dict | None = None) -> None:
@@ -199,15 +237,21 @@ class SessionManager:
         try:
             self._sink.log_event(active.id, kind, dict(detail or {}))
         except Exception as exc:
-            self.sink_errors += 1
+            self._call_errors += 1
             self.last_sink_error = f"log_event: {type(exc).__name__}: {exc}"
 
     def status(self) -> dict[str, Any]:
+        """For ``/api/state``: ``sink_errors`` counts this manager's failed calls plus what the sink reports
+        through an optional ``health()`` (``{"errors": int, "last_error": str | None, ...}``: e.g. the study
+        writer's rejected or quarantined rows), so a sink that fails on its own thread is visible too."""
         a = self._active
+        health = self._health()
+        errors = self._call_errors + int(health.get("errors", 0) or 0)
         return {
             "active": a.to_json() if a is not None else None,
             "frames_recorded": self.frames_recorded,
             "sink": type(self._sink).__name__,
-            "sink_errors": self.sink_errors,
-            "last_sink_error": self.last_sink_error,
+            "sink_errors": errors,
+            "last_sink_error": health.get("last_error") or self.last_sink_error,
+            "sink_health": health or None,
         }

@@ -20,7 +20,26 @@ acknowledged ones; rows still queued when the process dies were never acknowledg
 Events: ``start``/``stop`` are written synchronously by ``start_session``/``stop_session``; other events go
 through the same queue as the samples (so they keep their order). From each frame's status flags the
 recorder also logs ``tracking_lost`` (when ``TRACKING_LOST`` appears) and ``reregistration`` (when
-``GLOBAL_REGISTRATION`` appears) on their rising edge.
+``GLOBAL_REGISTRATION`` appears) on their rising edge. Every event carries both clocks: ``t_s`` on the
+session's sample clock (the frame's stamp, or the newest sample's) and ``wall_s``.
+
+The timeline: sample times never go backwards within a *segment*. A ``source`` event (the console switched
+its source, or a remote client says so) starts the next segment, and so does a console frame whose stamp is
+older than the previous one (logged as ``clock_step``); remote samples whose ``t_s`` decreases within a
+segment are refused (``SampleOrderError``, HTTP 409). Readers compute the metrics per segment.
+
+Failures (the study log never silently stops): every field is range-checked before a row is queued
+(``store.sample_row``). If the database still refuses a batch, the writer tells the two kinds apart:
+- *transient* (connection lost, database locked: ``OperationalError``, ``InterfaceError``, pool timeout): the
+  batch stays and is retried with a back-off (0.05 .. 2 s) until it commits;
+- *deterministic* (anything else: an out-of-range value, a constraint): retrying cannot help, so the batch is
+  split in halves until the refused rows are alone; every other row is committed, each refused row is kept in
+  the ``quarantine`` table with its error and its ticket is reported as failed (never acknowledged).
+``health()`` (shown in ``/api/state`` as ``session.sink_errors`` / ``sink_health`` and on the console) counts
+quarantined rows, refused frames, dropped rows and failed write attempts, with the last error.
+
+Restart: a recorder that owns sessions (``close_orphans=True``, the console and ``study serve``) closes, when
+it starts, the sessions a dead process of this host left open, as ``interrupted`` at their last sample.
 """
 
 from __future__ import annotations
@@ -32,16 +51,21 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterable, Literal, Mapping
 
-from sqlalchemy.exc import DataError, IntegrityError
+from sqlalchemy.exc import DisconnectionError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
 from server.study.store import (
     StudyStore,
     StudyStoreError,
     event_row,
     sample_row,
+    this_process,
     validate_modality,
     validate_subject_id,
 )
+
+TRANSIENT_ERRORS = (OperationalError, InterfaceError, DisconnectionError, PoolTimeoutError)
+"""Database errors worth retrying (the database is unreachable or busy); every other one is the rows' fault."""
 
 log = logging.getLogger("safear.study")
 
@@ -67,6 +91,10 @@ class SessionRejected(StudyStoreError, _ConsoleSessionError):
     with this message instead of reporting a failed sink (503)."""
 
 
+class SampleOrderError(StudyStoreError):
+    """Remote samples whose ``t_s`` decreases within a timeline segment (HTTP 409); nothing was queued."""
+
+
 @dataclass(frozen=True)
 class Tickets:
     """The tickets ``first..last`` (inclusive) of rows handed to the recorder in one call; empty if last < first."""
@@ -86,6 +114,13 @@ class _SessionState:
     prev_status: int = 0
     committed: int = 0
     """Samples of this session committed by this recorder."""
+    segment: int = 0
+    """Timeline segment of the next sample."""
+    last_t: float | None = None
+    """Sample time of the newest sample queued (highest idx), s; None before the first one."""
+    last_idx: int = -1
+    segment_started: bool = False
+    """A new segment was opened and has no sample yet (its first sample may be earlier than ``last_t``)."""
 
 
 class StudyRecorder:
@@ -97,6 +132,8 @@ class StudyRecorder:
         flush_interval_s: longest time an item waits in the queue before its batch is written (<= 0.1).
         max_batch: most rows in one transaction.
         max_pending: queued rows beyond this are dropped (counted in ``dropped``) rather than blocking.
+        close_orphans: close the sessions a dead process of this host left open (``StudyStore.close_orphans``)
+            before recording; the processes that own sessions pass True (the console, ``study serve``).
     """
 
     def __init__(
@@ -107,6 +144,7 @@ class StudyRecorder:
         flush_interval_s: float = 0.05,
         max_batch: int = 5000,
         max_pending: int = 1_000_000,
+        close_orphans: bool = False,
     ) -> None:
         if not 0 < flush_interval_s <= 0.1:
             raise ValueError(f"flush_interval_s must be in (0, 0.1] s, got {flush_interval_s}")
@@ -131,9 +169,36 @@ class StudyRecorder:
         self.ignored_frames = 0
         """Frames recorded for a session that was already stopped."""
         self.write_errors = 0
+        """Failed write attempts (transient ones are retried, deterministic ones isolate the refused rows)."""
+        self.quarantined = 0
+        """Rows the database refused deterministically, kept in the ``quarantine`` table, never acknowledged."""
+        self.retrying = False
+        """True while the writer waits for the database to come back."""
         self.last_error: str | None = None
+        self.interrupted_sessions: list[int] = []
+        """Orphaned sessions this recorder closed at start (``close_orphans``)."""
+        if close_orphans:
+            self.interrupted_sessions = store.close_orphans()
+            for sid in self.interrupted_sessions:
+                log.warning("study session %d was left open by a process that died: closed as interrupted", sid)
         self._writer = threading.Thread(target=self._run, name="study-writer", daemon=True)
         self._writer.start()
+
+    def health(self) -> dict[str, Any]:
+        """What went wrong so far (``SessionManager.status`` shows it in ``/api/state``): ``errors`` is the sum
+        of dropped rows (queue overflow and quarantined rows), refused frames and failed write attempts."""
+        with self._cond:
+            pending = len(self._queue)
+        return {
+            "errors": self.rejected_frames + self.dropped + self.write_errors,
+            "quarantined": self.quarantined,
+            "rejected_frames": self.rejected_frames,
+            "dropped": self.dropped,
+            "write_errors": self.write_errors,
+            "retrying": self.retrying,
+            "pending": pending,
+            "last_error": self.last_error,
+        }
 
     # -------------------------------------------------------------------------- SessionSink
 
@@ -144,21 +209,30 @@ class StudyRecorder:
         round: int,
         source: str,
         config_snapshot: dict[str, Any],
+        *,
+        owner: str | None = None,
+        started_at_s: float | None = None,
     ) -> int:
         """Create the session and commit it before returning (so the returned ID is acknowledged).
 
+        Args:
+            owner: ``"remote"`` for a session a remote client records (it survives a restart of this
+                process); default this process (closed as ``interrupted`` if the process dies).
+            started_at_s: wall clock of the start (default now; the demo passes its virtual clock).
         Raises:
             SessionRejected: a malformed subject ID, modality or round.
         """
+        from server.study.store import check_int
+
         try:
             validate_subject_id(subject_id)
             validate_modality(modality)
-            if not isinstance(round, int) or isinstance(round, bool) or round < 0:
-                raise StudyStoreError(f"round must be a non-negative integer, got {round!r}")
+            check_int("round", round)
         except StudyStoreError as exc:
             raise SessionRejected(str(exc)) from None
         session_id = self.store.create_session(
-            subject_id, modality, round, source=source, config_snapshot=config_snapshot
+            subject_id, modality, round, source=source, config_snapshot=config_snapshot,
+            owner=owner or this_process(), started_at_s=started_at_s,
         )
         with self._cond:
             self._sessions[session_id] = _SessionState(next_idx=0)
@@ -180,10 +254,20 @@ class StudyRecorder:
                 if not state.open:
                     self.ignored_frames += 1
                     return -1
+                stamp = float(result.stamp_s)
+                wall = result.processed_wall_s
+                events = []
+                if state.last_t is not None and stamp < state.last_t and not state.segment_started:
+                    # The source's clock went back (a looping recording, a restarted source): keep the frame,
+                    # start a new segment so that no reader ever sees a backwards step inside one.
+                    state.segment += 1
+                    events.append(event_row(session_id, "clock_step", {
+                        "idx": state.next_idx, "from_t_s": state.last_t, "to_t_s": stamp, "segment": state.segment,
+                    }, t_s=stamp, wall_s=wall))
                 row = sample_row(
                     session_id,
                     state.next_idx,
-                    result.stamp_s,
+                    stamp,
                     psm1_distance_m=psm1.distance_m,
                     psm2_distance_m=psm2.distance_m,
                     psm1_tip=None if psm1.tip_ecm is None else tuple(float(v) for v in psm1.tip_ecm),
@@ -191,23 +275,25 @@ class StudyRecorder:
                     fitness=fitness,
                     status=status,
                     frame_seq=result.seq,
-                    wall_s=result.processed_wall_s,
+                    wall_s=wall,
+                    segment=state.segment,
                 )
+                state.last_idx, state.last_t, state.segment_started = state.next_idx, stamp, False
                 state.next_idx += 1
                 rising = status & ~state.prev_status
                 state.prev_status = status
-                events = []
-                detail = {"frame_seq": int(result.seq), "t_s": float(result.stamp_s)}
+                detail = {"frame_seq": int(result.seq), "idx": row["idx"]}
                 if rising & _TRACKING_LOST:
-                    events.append(event_row(session_id, "tracking_lost", detail, t_s=result.processed_wall_s))
+                    events.append(event_row(session_id, "tracking_lost", detail, t_s=stamp, wall_s=wall))
                 if rising & _GLOBAL_REGISTRATION:
-                    events.append(event_row(session_id, "reregistration", detail, t_s=result.processed_wall_s))
+                    events.append(event_row(session_id, "reregistration", detail, t_s=stamp, wall_s=wall))
                 ticket = self._enqueue_locked("sample", row)
                 for ev in events:
                     self._enqueue_locked("event", ev)
                 return ticket
         except Exception as exc:  # a malformed frame must not take the perception loop down
             self.rejected_frames += 1
+            self.last_error = f"frame of session {session_id} not recorded: {type(exc).__name__}: {exc}"[:1000]
             log.warning("study: frame of session %s not recorded: %s", session_id, exc)
             return -1
 
@@ -217,36 +303,67 @@ class StudyRecorder:
         Each mapping needs ``idx`` and ``t_s`` and may have the other ``sample_row`` keywords. A sample whose
         ``idx`` is already stored is skipped when written, so re-sending unacknowledged samples is safe.
 
+        Order: taken in ``idx`` order, every sample newer than the newest one queued (higher ``idx``) must
+        have ``t_s`` >= its predecessor's within the current segment (a ``source`` event starts a new one).
+        Samples at or below the newest ``idx`` are re-sends (skipped if stored) and are not order-checked.
+
         Raises:
+            SampleOrderError: ``t_s`` decreases within the segment (nothing is queued then).
             StudyStoreError: unknown or stopped session, or a malformed sample (nothing is queued then).
         """
         state = self._state(session_id)
-        rows = []
+        parsed = []
         for s in samples:
             s = dict(s)
+            s.pop("segment", None)  # the recorder assigns segments
             try:
                 idx, t_s = s.pop("idx"), s.pop("t_s")
             except KeyError as exc:
                 raise StudyStoreError(f"sample needs {exc.args[0]!r}") from None
-            rows.append(sample_row(session_id, idx, t_s, **s))
+            parsed.append((idx, t_s, s))
         with self._cond:
             if not state.open:
                 raise StudyStoreError(f"session {session_id} is stopped")
+            rows = []
+            last_idx, last_t, fresh = state.last_idx, state.last_t, state.segment_started
+            for idx, t_s, s in sorted(parsed, key=lambda p: (p[0] if isinstance(p[0], int) else -1)):
+                row = sample_row(session_id, idx, t_s, segment=state.segment, **s)
+                if row["idx"] > last_idx:
+                    if last_t is not None and row["t_s"] < last_t and not fresh:
+                        raise SampleOrderError(
+                            f"sample {row['idx']}: t_s {row['t_s']:g} s is before sample {last_idx}'s {last_t:g} s; "
+                            "sample times must not decrease within a session (log a 'source' event first to "
+                            "start a new timeline segment)"
+                        )
+                    last_idx, last_t, fresh = row["idx"], row["t_s"], False
+                rows.append(row)
             first = self._next_ticket
             for row in rows:
                 self._enqueue_locked("sample", row)
                 state.next_idx = max(state.next_idx, row["idx"] + 1)
+            state.last_idx, state.last_t, state.segment_started = last_idx, last_t, fresh
             return Tickets(first, self._next_ticket - 1)
 
     def log_event(self, session_id: int, kind: str, detail: Any = None) -> int:
-        """Queue an event (``pause``, ``resume``, ``reregister``, ``note``, ...: ``EVENT_KINDS``); returns its ticket."""
-        self._state(session_id)
-        row = event_row(session_id, kind, detail)
+        """Queue an event (``pause``, ``resume``, ``reregister``, ``note``, ...: ``EVENT_KINDS``); returns its ticket.
+
+        Stamped with the newest sample's ``t_s`` and the wall clock. A ``source`` event (the source was
+        switched) starts the next timeline segment. Raises ``StudyStoreError`` for a malformed kind or detail."""
+        state = self._state(session_id)
         with self._cond:
+            row = event_row(session_id, kind, detail, t_s=state.last_t)
+            if kind == "source" and state.last_idx >= 0:
+                state.segment += 1
+                state.segment_started = True
+                if isinstance(row["detail"], dict):
+                    row["detail"] = dict(row["detail"], segment=state.segment, first_idx=state.next_idx)
             return self._enqueue_locked("event", row)
 
-    def stop_session(self, session_id: int, *, timeout: float = 30.0) -> None:
+    def stop_session(self, session_id: int, *, timeout: float = 30.0, ended_at_s: float | None = None) -> None:
         """Stop accepting frames for the session, commit everything queued, then commit its end time.
+
+        Rows the database refuses are quarantined (module doc), so this waits only for a database that is
+        unreachable. ``ended_at_s``: wall clock of the end (default now).
 
         Raises:
             TimeoutError: the queued rows could not be committed within ``timeout`` s (database down).
@@ -254,9 +371,11 @@ class StudyRecorder:
         state = self._state(session_id)
         with self._cond:
             state.open = False
-        if not self.flush(timeout=timeout):
-            raise TimeoutError(f"study: could not commit session {session_id}'s samples within {timeout} s")
-        self.store.end_session(session_id)
+        self.flush(timeout=timeout)
+        with self._cond:
+            if self._committed < self._next_ticket - 1:
+                raise TimeoutError(f"study: could not commit session {session_id}'s samples within {timeout} s")
+        self.store.end_session(session_id, ended_at_s=ended_at_s, t_s=state.last_t)
         log.info("study session %d stopped (%d samples committed here)", session_id, state.committed)
 
     # ----------------------------------------------------------------------------- acks
@@ -349,7 +468,11 @@ class StudyRecorder:
             return state
         # A session started by another process (or before a restart): continue after its last sample.
         info = self.store.get_session(session_id)  # raises StudyStoreError if unknown
-        state = _SessionState(next_idx=self.store.max_sample_idx(session_id) + 1, open=info.open)
+        last = self.store.last_sample(session_id)
+        state = _SessionState(next_idx=0, open=info.open)
+        if last is not None:
+            state.last_idx, state.last_t, state.segment = last["idx"], last["t_s"], last["segment"]
+            state.next_idx = last["idx"] + 1
         with self._cond:
             return self._sessions.setdefault(session_id, state)
 
@@ -387,37 +510,69 @@ class StudyRecorder:
             batch = self._take_batch()
             if batch is None:
                 return
-            samples = [row for _, kind, row, _ in batch if kind == "sample"]
-            events = [row for _, kind, row, _ in batch if kind == "event"]
-            ok = self._write(samples, events)
+            refused = self._write(batch)
             with self._cond:
-                if ok:
-                    self._acked_samples += len(samples)
-                    for row in samples:
+                for ticket, kind, row, _ in batch:
+                    if ticket in refused:
+                        self._failed.append(Tickets(ticket, ticket))
+                    elif kind == "sample":
+                        self._acked_samples += 1
                         state = self._sessions.get(row["session_id"])
                         if state is not None:
                             state.committed += 1
-                else:
-                    self._failed.append(Tickets(batch[0][0], batch[-1][0]))
-                    self.dropped += len(batch)
                 self._committed = batch[-1][0]
                 self._cond.notify_all()
 
-    def _write(self, samples: list[dict[str, Any]], events: list[dict[str, Any]]) -> bool:
-        """Insert and commit with retries; False only when the database rejects the rows themselves."""
+    def _write(self, batch: list[tuple[int, str, dict[str, Any], float]]) -> set[int]:
+        """Commit ``batch``; returns the tickets of the rows the database refused (now quarantined).
+
+        A transient failure retries the same rows (back-off up to 2 s); a deterministic one splits the rows
+        in halves until each refused row is alone, commits every other row and quarantines the refused ones."""
+        refused: set[int] = set()
+        work = [batch]
         backoff = 0.05
-        while True:
+        while work:
+            chunk = work.pop()
+            samples = [row for _, kind, row, _ in chunk if kind == "sample"]
+            events = [row for _, kind, row, _ in chunk if kind == "event"]
             try:
                 self.store.add_samples(samples, events)
-                return True
-            except (IntegrityError, DataError) as exc:  # the rows are bad: retrying cannot help
+                self.retrying = False
+                backoff = 0.05
+                continue
+            except TRANSIENT_ERRORS as exc:  # connection lost, database locked, ...: keep the rows and retry
                 self.write_errors += 1
-                self.last_error = repr(exc)
-                log.error("study: the database rejected %d rows: %s", len(samples) + len(events), exc)
-                return False
-            except Exception as exc:  # connection lost, database locked, ...: keep the rows and retry
-                self.write_errors += 1
-                self.last_error = repr(exc)
+                self.retrying = True
+                self.last_error = f"write failed, retrying: {type(exc).__name__}: {exc}"[:1000]
                 log.warning("study: write failed (%s); retrying in %.2f s", exc, backoff)
+                work.append(chunk)
                 time.sleep(backoff)
                 backoff = min(2.0 * backoff, 2.0)
+                continue
+            except Exception as exc:  # the rows' fault: never retried as they are
+                self.write_errors += 1
+                error = f"{type(exc).__name__}: {exc}"[:2000]
+            if len(chunk) > 1:
+                half = len(chunk) // 2
+                work += [chunk[half:], chunk[:half]]  # the first half is written first
+                continue
+            ticket, kind, row, _ = chunk[0]
+            refused.add(ticket)
+            self.quarantined += 1
+            self.dropped += 1
+            self.last_error = f"{kind} of session {row.get('session_id')} quarantined: {error}"[:1000]
+            log.error("study: the database refused a %s row (quarantined): %s", kind, error)
+            self._quarantine(kind, row, error)
+        return refused
+
+    def _quarantine(self, kind: str, row: dict[str, Any], error: str) -> None:
+        backoff = 0.05
+        for _ in range(20):  # the quarantine insert itself can only fail transiently
+            try:
+                self.store.quarantine(kind, row, error)
+                return
+            except Exception as exc:
+                log.warning("study: could not quarantine a row (%s); retrying", exc)
+                time.sleep(backoff)
+                backoff = min(2.0 * backoff, 2.0)
+        log.error("study: gave up quarantining a %s row: %r (%s)", kind, row, error)

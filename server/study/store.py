@@ -11,14 +11,23 @@ to the newest revision when it opens it, so a store written by an older SafeAR i
 
 Tables (units: metres and seconds; times are POSIX seconds, sample times are the source clock):
 
-- ``subjects``: pseudonymous IDs only (``^[A-Za-z0-9_-]{1,32}$``), never names.
-- ``sessions``: subject, modality (``control`` | ``ar``), round, start/end (wall clock), source, config snapshot.
+- ``subjects``: pseudonymous IDs only (``server.study.subject_id``: the one rule), never names.
+- ``sessions``: subject, modality (``control`` | ``ar``), round, start/end (wall clock), how it ended
+  (``end_reason``: ``stopped`` | ``interrupted``), which process records it (``owner``), source, config
+  snapshot (secrets redacted: ``pipeline.config.redact_secrets``).
 - ``samples``: one row per frame; primary key ``(session_id, idx)`` where ``idx`` is the session's sample
   number (0, 1, ...). Re-sending a sample with the same ``idx`` is a no-op, so a client that retries after a
   lost acknowledgement never duplicates rows. NaN (unknown) is stored as NULL and read back as NaN.
-- ``events``: start, stop, pause, resume, reregister, reregistration, tracking_lost, source, ... (``EVENT_KINDS``).
+  ``segment``: the timeline segment (0, 1, ...): a source switch during a session starts the next one.
+- ``events``: start, stop, pause, resume, reregister, reregistration, tracking_lost, source, interrupted, ...
+  (``EVENT_KINDS``); ``t_s`` on the session's sample clock (as ``samples.t_s``; NULL before the first
+  sample), ``wall_s`` on the wall clock (as ``samples.wall_s`` and ``sessions.*_at_s``).
 - ``sus_answers``: the 10 answers (1..5) of one questionnaire and its score; the newest per subject and
   modality is the one the report uses.
+- ``quarantine``: rows the database refused (with the error): kept for inspection, never retried.
+
+Clocks, by column name: ``t_s`` is always the source clock of the frames (a session's sample clock);
+``wall_s`` and ``*_at_s`` are always POSIX wall-clock seconds.
 
 This module does storage only; the metrics live in ``metrics.py`` and are computed from the arrays that
 ``StudyStore.session_arrays`` returns.
@@ -26,8 +35,11 @@ This module does storage only; the metrics live in ``metrics.py`` and are comput
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import re
+import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +48,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 from sqlalchemy import (
     JSON,
+    Text,
     CheckConstraint,
     Float,
     ForeignKey,
@@ -55,22 +68,33 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 from sqlalchemy.pool import StaticPool
 
+from server.study.subject_id import SUBJECT_ID_PATTERN, subject_id_problem  # noqa: F401 (re-exported)
+
 Modality = Literal["control", "ar"]
 MODALITIES: tuple[str, ...] = ("control", "ar")
 EVENT_KINDS: tuple[str, ...] = (
     "start", "stop", "pause", "resume", "reregister", "reregistration", "tracking_lost", "source",
-    "source_ended", "note",
+    "source_ended", "note", "interrupted", "clock_step",
 )
 """Known event kinds. ``reregister``: the operator asked for global registration; ``reregistration``: it ran
 (the frame's ``GLOBAL_REGISTRATION`` flag); ``tracking_lost``: ICP lost the model. Other lower-case
-identifiers (``EVENT_KIND_PATTERN``) are stored as given, so a new console event never fails to log."""
+identifiers (``EVENT_KIND_PATTERN``) are stored as given, so a new console event never fails to log.
+``interrupted``: the recording process died; the session was closed at its last sample when the next one
+started. ``clock_step``: a console frame's time stamp went backwards (stored; readers segment there)."""
 EVENT_KIND_PATTERN = r"^[a-z][a-z0-9_]{0,31}$"
 _EVENT_RE = re.compile(EVENT_KIND_PATTERN)
-SUBJECT_ID_PATTERN = r"^[A-Za-z0-9_-]{1,32}$"
-_SUBJECT_RE = re.compile(SUBJECT_ID_PATTERN)
+INT32_MAX = 2**31 - 1
+"""Largest value of an ``Integer`` column on every backend (PostgreSQL's ``integer`` is 32-bit)."""
+TIME_LIMIT_S = 1e11
+"""|t| beyond this is not a time in seconds (nanoseconds passed as seconds, a garbage value)."""
+LENGTH_LIMIT_M = 10.0
+"""|distance| and |tip coordinate| beyond this are not in an endoscope's field (mm passed as m, garbage)."""
+DETAIL_MAX_DEPTH = 8
+DETAIL_MAX_BYTES = 16384
+"""Bounds of an event's ``detail`` (nesting depth, JSON size): a deeper or larger one is refused at the door."""
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-HEAD_REVISION = "0001"
+HEAD_REVISION = "0002"
 """The newest migration (a test checks it against Alembic's head). A database already there opens without
 importing Alembic, which keeps a restarting logging process quick."""
 
@@ -79,17 +103,90 @@ class StudyStoreError(ValueError):
     """Bad input to the store (unknown session, malformed subject ID, ...); the message says which."""
 
 
+class StudyStoreMissing(StudyStoreError):
+    """A reading command named a store that does not exist (nothing was created)."""
+
+
 def validate_subject_id(subject_id: str) -> str:
-    """Return ``subject_id`` if it is a pseudonymous ID (letters, digits, ``_``, ``-``; 1..32 characters).
+    """Return ``subject_id`` if it follows ``server.study.subject_id``'s rule.
 
     Raises:
         StudyStoreError: anything else (names with spaces, e-mail addresses, empty strings, non-strings).
     """
-    if not isinstance(subject_id, str) or not _SUBJECT_RE.fullmatch(subject_id):
-        raise StudyStoreError(
-            f"subject ID {subject_id!r} is not pseudonymous: use 1-32 letters, digits, '_' or '-' (no names)"
-        )
+    problem = subject_id_problem(subject_id)
+    if problem is not None:
+        raise StudyStoreError(problem)
     return subject_id
+
+
+def check_int(name: str, value: Any, *, lo: int = 0, hi: int = INT32_MAX) -> int:
+    """``value`` as an int in ``[lo, hi]`` (bools and non-integers refused); ``StudyStoreError`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise StudyStoreError(f"{name} must be an integer, got {value!r}")
+    value = int(value)
+    if not lo <= value <= hi:
+        raise StudyStoreError(f"{name} must be in {lo}..{hi}, got {value}")
+    return value
+
+
+def check_float(name: str, value: Any, *, limit: float, lo: float | None = None, unknown_ok: bool = True) -> float | None:
+    """``value`` as a float with ``|value| <= limit`` (and ``>= lo``); None/NaN/inf are unknown (None) when
+    ``unknown_ok``, else refused. ``StudyStoreError`` with the field's name otherwise."""
+    if value is None:
+        if unknown_ok:
+            return None
+        raise StudyStoreError(f"{name} is required")
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise StudyStoreError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        if unknown_ok:
+            return None
+        raise StudyStoreError(f"{name} must be finite, got {value!r}")
+    if abs(v) > limit or (lo is not None and v < lo):
+        raise StudyStoreError(f"{name} must be in {lo if lo is not None else -limit:g}..{limit:g}, got {v:g}")
+    return v
+
+
+def detail_problem(detail: Any, *, max_depth: int = DETAIL_MAX_DEPTH, max_bytes: int = DETAIL_MAX_BYTES) -> str | None:
+    """None when an event ``detail`` is plain JSON within the bounds, else what is wrong. Iterative (a deeply
+    nested value cannot make this raise ``RecursionError``)."""
+    stack = [(detail, 1)]
+    nodes = 0
+    while stack:
+        node, depth = stack.pop()
+        nodes += 1
+        if nodes > max_bytes:
+            return f"event detail has more than {max_bytes} values"
+        if isinstance(node, dict):
+            children = list(node.values())
+            if any(not isinstance(k, str) for k in node):
+                return "event detail keys must be strings"
+        elif isinstance(node, (list, tuple)):
+            children = list(node)
+        elif node is None or isinstance(node, (str, bool)):
+            continue
+        elif isinstance(node, (int, np.integer)):
+            if abs(int(node)) > 2**53:
+                return f"event detail integer {int(node)} is beyond 2**53 (not exact in JSON)"
+            continue
+        elif isinstance(node, (float, np.floating)):
+            if not math.isfinite(float(node)):
+                return "event detail numbers must be finite"
+            continue
+        else:
+            return f"event detail must be JSON (got a {type(node).__name__})"
+        if children and depth >= max_depth:
+            return f"event detail is nested deeper than {max_depth} levels"
+        stack.extend((c, depth + 1) for c in children)
+    size = len(json.dumps(detail, allow_nan=False, default=str))
+    if size > max_bytes:
+        return f"event detail is {size} bytes of JSON; at most {max_bytes}"
+    return None
 
 
 def validate_modality(modality: str) -> str:
@@ -133,7 +230,11 @@ class StudySession(Base):
     started_at_s: Mapped[float] = mapped_column(Float, nullable=False)
     """Wall clock (POSIX s) when the session was started."""
     ended_at_s: Mapped[float | None] = mapped_column(Float, nullable=True)
-    """Wall clock when it was stopped; NULL while it is open (or if the console died before stopping it)."""
+    """Wall clock when it was stopped; NULL while it is open. An interrupted session ends at its last sample."""
+    end_reason: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    """``stopped`` (by the coordinator or client) or ``interrupted`` (the recording process died); NULL while open."""
+    owner: Mapped[str | None] = mapped_column(String(120), nullable=True)
+    """The process that records the session (``pid:<pid>@<host>``), or ``remote`` (a remote client does)."""
     source: Mapped[str] = mapped_column(String(200), nullable=False, default="")
     config_snapshot: Mapped[dict[str, Any]] = mapped_column(JSON, nullable=False, default=dict)
 
@@ -158,6 +259,8 @@ class Sample(Base):
     fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
     status: Mapped[int] = mapped_column(Integer, nullable=False, default=0)
     """``pipeline.types.Status`` bit flags."""
+    segment: Mapped[int] = mapped_column(Integer, nullable=False, default=0, server_default="0")
+    """Timeline segment (0, 1, ...): a source switch during the session starts the next one."""
 
 
 class Event(Base):
@@ -165,10 +268,28 @@ class Event(Base):
     __table_args__ = (Index(None, "session_id"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     session_id: Mapped[int] = mapped_column(Integer, ForeignKey("sessions.id"), nullable=False)
-    t_s: Mapped[float] = mapped_column(Float, nullable=False)
+    t_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    """The session's sample clock (as ``samples.t_s``): the frame's time for frame events, else the newest
+    sample's; NULL before the session's first sample."""
+    wall_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     """Wall clock (POSIX s)."""
     kind: Mapped[str] = mapped_column(String(32), nullable=False)
     detail: Mapped[Any] = mapped_column(JSON, nullable=True)
+
+
+class QuarantinedRow(Base):
+    """A row the database refused (deterministically): kept with its error, never retried."""
+
+    __tablename__ = "quarantine"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    at_s: Mapped[float] = mapped_column(Float, nullable=False)
+    """Wall clock when it was refused."""
+    session_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    kind: Mapped[str] = mapped_column(String(16), nullable=False)
+    """``sample`` or ``event``."""
+    row: Mapped[str] = mapped_column(Text, nullable=False)
+    """The row as JSON text (values ``repr``'d where JSON cannot hold them)."""
+    error: Mapped[str] = mapped_column(Text, nullable=False)
 
 
 class SusAnswer(Base):
@@ -215,6 +336,8 @@ class SessionInfo:
     sample_count: int = 0
     t_span_s: float | None = None
     """Last minus first sample time (the task's duration on the source clock); None without samples."""
+    end_reason: str | None = None
+    owner: str | None = None
 
     @property
     def open(self) -> bool:
@@ -232,6 +355,7 @@ class SessionInfo:
             "sample_count": self.sample_count,
             "t_span_s": self.t_span_s,
             "open": self.open,
+            "end_reason": self.end_reason,
         }
         if with_config:
             out["config_snapshot"] = self.config_snapshot
@@ -266,6 +390,8 @@ class SessionArrays:
     """(N,) int64 ``Status`` flags."""
     idx: np.ndarray
     """(N,) int64 sample numbers."""
+    segment: np.ndarray | None = None
+    """(N,) int64 timeline segments (a source switch starts the next); None means all 0."""
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
@@ -291,25 +417,33 @@ def sample_row(
     status: int = 0,
     frame_seq: int | None = None,
     wall_s: float | None = None,
+    segment: int = 0,
 ) -> dict[str, Any]:
-    """A ``samples`` row as a dict (NaN/inf -> NULL). Tips are (3,) m in ecm, or None when unknown."""
-    if not math.isfinite(float(t_s)):
-        raise StudyStoreError(f"sample {idx}: time must be finite, got {t_s!r}")
+    """A ``samples`` row as a dict (NaN/inf -> NULL). Tips are (3,) m in ecm, or None when unknown.
+
+    Every field is range-checked here (the one place both the console's frames and remote samples pass):
+    integers within the database's 32-bit columns, times finite with ``|t| <= TIME_LIMIT_S``, lengths within
+    ``LENGTH_LIMIT_M``, fitness in 0..1. Raises ``StudyStoreError`` naming the field."""
+    session_id = check_int("session_id", session_id)
+    idx = check_int("idx", idx)
+    where = f"sample {idx}"
     row: dict[str, Any] = {
-        "session_id": int(session_id),
-        "idx": int(idx),
-        "frame_seq": None if frame_seq is None else int(frame_seq),
-        "t_s": float(t_s),
-        "wall_s": _nan_to_none(wall_s),
-        "psm1_distance_m": _nan_to_none(psm1_distance_m),
-        "psm2_distance_m": _nan_to_none(psm2_distance_m),
-        "fitness": _nan_to_none(fitness),
-        "status": int(status),
+        "session_id": session_id,
+        "idx": idx,
+        "frame_seq": None if frame_seq is None else check_int(f"{where}: frame_seq", frame_seq),
+        "t_s": check_float(f"{where}: t_s", t_s, limit=TIME_LIMIT_S, unknown_ok=False),
+        "wall_s": check_float(f"{where}: wall_s", wall_s, limit=TIME_LIMIT_S),
+        "psm1_distance_m": check_float(f"{where}: psm1_distance_m", psm1_distance_m, limit=LENGTH_LIMIT_M),
+        "psm2_distance_m": check_float(f"{where}: psm2_distance_m", psm2_distance_m, limit=LENGTH_LIMIT_M),
+        "fitness": check_float(f"{where}: fitness", fitness, limit=1.0, lo=0.0),
+        "status": check_int(f"{where}: status", status),
+        "segment": check_int(f"{where}: segment", segment),
     }
     for name, tip in (("psm1", psm1_tip), ("psm2", psm2_tip)):
-        values = (None, None, None) if tip is None else tuple(_nan_to_none(v) for v in tip)
+        values = (None, None, None) if tip is None else tuple(tip)
         if len(values) != 3:
-            raise StudyStoreError(f"sample {idx}: {name} tip must have 3 coordinates, got {len(values)}")
+            raise StudyStoreError(f"{where}: {name} tip must have 3 coordinates, got {len(values)}")
+        values = tuple(check_float(f"{where}: {name}_tip", v, limit=LENGTH_LIMIT_M) for v in values)
         row[f"{name}_tip_x"], row[f"{name}_tip_y"], row[f"{name}_tip_z"] = values
     return row
 
@@ -364,10 +498,14 @@ class StudyStore:
     Args:
         url: SQLAlchemy URL: ``sqlite:///path.db`` (WAL, synchronous=FULL) or ``postgresql+psycopg://...``.
         migrate: upgrade the schema to the newest Alembic revision on open (default).
+        create: make the store if it does not exist (a SQLite file and its folders, the schema in an empty
+            database). Only the commands that record (``serve``, ``demo``, the console) pass True; readers
+            (report, export) pass False and get ``StudyStoreMissing`` naming the path instead.
     """
 
-    def __init__(self, url: str, *, migrate: bool = True) -> None:
-        """Raises ``StudyStoreError`` for a URL that is not a supported database, or one that cannot be opened."""
+    def __init__(self, url: str, *, migrate: bool = True, create: bool = True) -> None:
+        """Raises ``StudyStoreError`` for a URL that is not a supported database, or one that cannot be opened;
+        ``StudyStoreMissing`` when ``create`` is False and there is no study store at ``url``."""
         self.url = url
         try:
             backend = make_url(url).get_backend_name()
@@ -386,7 +524,14 @@ class StudyStore:
             if database in (None, "", ":memory:"):
                 kwargs.update(poolclass=StaticPool, connect_args={"check_same_thread": False})
             else:
-                Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+                path = Path(database).expanduser()
+                if not create and not path.is_file():
+                    raise StudyStoreMissing(
+                        f"no study database at {path.resolve()} (give the right --database-url; only "
+                        "'safear serve', 'safear study serve' and 'safear study demo' create one)"
+                    )
+                if create:
+                    path.parent.mkdir(parents=True, exist_ok=True)
                 kwargs.update(connect_args={"check_same_thread": False, "timeout": 10.0})
         else:
             kwargs.update(pool_pre_ping=True)
@@ -397,6 +542,9 @@ class StudyStore:
         if self.is_sqlite:
             event.listen(self.engine, "connect", _sqlite_pragmas)
         self._sessionmaker = sessionmaker(self.engine, expire_on_commit=False)
+        if not create and current_revision(self.engine) is None:
+            self.engine.dispose()
+            raise StudyStoreMissing(f"{self!r} holds no SafeAR study (no schema revision); nothing was created")
         if migrate and current_revision(self.engine) != HEAD_REVISION:
             try:
                 run_migrations(self.engine)
@@ -450,12 +598,17 @@ class StudyStore:
         source: str = "",
         config_snapshot: dict[str, Any] | None = None,
         started_at_s: float | None = None,
+        owner: str | None = None,
     ) -> int:
-        """Insert a session (and its subject if new) and commit; returns the session ID."""
+        """Insert a session (and its subject if new) and commit; returns the session ID.
+
+        ``config_snapshot`` is stored with every secret redacted (``pipeline.config.redact_secrets``), whoever
+        made it. ``owner``: ``this_process()`` for a session this process records, ``"remote"`` for one a
+        remote client records (``close_orphans`` only closes the first kind)."""
         validate_subject_id(subject_id)
         validate_modality(modality)
-        if not isinstance(round, int) or isinstance(round, bool) or round < 0:
-            raise StudyStoreError(f"round must be a non-negative integer, got {round!r}")
+        round = check_int("round", round)
+        snapshot = _redacted(config_snapshot or {})
         now = time.time() if started_at_s is None else float(started_at_s)
         with self._session() as db, db.begin():
             if db.get(Subject, subject_id) is None:
@@ -468,27 +621,107 @@ class StudyStore:
                 started_at_s=now,
                 ended_at_s=None,
                 source=str(source)[:200],
-                config_snapshot=dict(config_snapshot or {}),
+                config_snapshot=snapshot,
+                owner=None if owner is None else str(owner)[:120],
             )
             db.add(row)
             db.flush()
-            db.add(Event(session_id=row.id, t_s=now, kind="start", detail={"source": str(source)[:200]}))
+            db.add(Event(session_id=row.id, t_s=None, wall_s=now, kind="start", detail={"source": str(source)[:200]}))
             return int(row.id)
 
-    def end_session(self, session_id: int, *, ended_at_s: float | None = None) -> None:
-        """Set the session's end time (first stop wins) and log a ``stop`` event; commits."""
+    def end_session(
+        self,
+        session_id: int,
+        *,
+        ended_at_s: float | None = None,
+        t_s: float | None = None,
+        reason: str = "stopped",
+        detail: Any = None,
+    ) -> bool:
+        """Set the session's end (wall clock; first end wins), its ``end_reason`` and log a ``stop`` (or
+        ``interrupted``) event at sample time ``t_s`` (default: the last sample's); commits. True if it ended it."""
+        if reason not in ("stopped", "interrupted"):
+            raise StudyStoreError(f"end reason must be 'stopped' or 'interrupted', got {reason!r}")
         now = time.time() if ended_at_s is None else float(ended_at_s)
         with self._session() as db, db.begin():
-            row = db.get(StudySession, int(session_id))
+            row = db.get(StudySession, check_int("session id", session_id))
             if row is None:
                 raise StudyStoreError(f"unknown session {session_id}")
-            if row.ended_at_s is None:
-                row.ended_at_s = now
-                db.add(Event(session_id=row.id, t_s=now, kind="stop", detail=None))
+            if row.ended_at_s is not None:
+                return False
+            if t_s is None:
+                t_s = db.scalar(
+                    select(Sample.t_s).where(Sample.session_id == row.id).order_by(Sample.idx.desc()).limit(1)
+                )
+            row.ended_at_s = now
+            row.end_reason = reason
+            db.add(Event(session_id=row.id, t_s=t_s, wall_s=now, kind="stop" if reason == "stopped" else reason,
+                         detail=detail))
+            return True
+
+    def close_orphans(self, *, is_alive: Any = None) -> list[int]:
+        """Close every open session whose recording process is gone as ``interrupted``, at its last sample's
+        time (wall clock ``samples.wall_s``, else its start), with an ``interrupted`` event; returns their IDs.
+
+        A session is orphaned when its ``owner`` is a process on this host that no longer runs (``is_alive(pid)``,
+        default ``os.kill(pid, 0)``), or when it has no owner (written before owners were recorded). Sessions
+        of processes on other hosts, and ``remote`` ones (a remote client continues them after a restart of
+        the logging server), are left open. Called by every process that records (console, ``study serve``,
+        the logging server) when it starts."""
+        alive = is_alive or _pid_alive
+        host = socket.gethostname()
+        closed = []
+        with self._session() as db:
+            open_rows = db.execute(
+                select(StudySession.id, StudySession.owner, StudySession.started_at_s).where(
+                    StudySession.ended_at_s.is_(None)
+                )
+            ).all()
+        for sid, owner, started in open_rows:
+            if owner == "remote":
+                continue
+            if owner is not None:
+                pid, _, where = owner.removeprefix("pid:").partition("@")
+                if where != host or not pid.isdigit() or int(pid) == os.getpid() or alive(int(pid)):
+                    continue
+            with self._session() as db:
+                last = db.execute(
+                    select(Sample.idx, Sample.t_s, Sample.wall_s).where(Sample.session_id == sid)
+                    .order_by(Sample.idx.desc()).limit(1)
+                ).first()
+            if last is None:
+                end, t_last, detail = float(started), None, {"last_idx": None}
+            else:
+                end = float(last.wall_s) if last.wall_s is not None else float(started)
+                t_last = float(last.t_s)
+                detail = {"last_idx": int(last.idx)}
+            detail.update(owner=owner, reason="the recording process ended without stopping the session",
+                          closed_at_wall_s=time.time())
+            if self.end_session(sid, ended_at_s=end, t_s=t_last, reason="interrupted", detail=detail):
+                closed.append(int(sid))
+        return closed
+
+    def quarantine(self, kind: str, row: dict[str, Any], error: str) -> None:
+        """Keep a row the database refused, with its error (commits; never raises for the row's content)."""
+        sid = row.get("session_id") if isinstance(row, dict) else None
+        sid = int(sid) if isinstance(sid, int) and 0 <= sid <= INT32_MAX else None
+        text_row = json.dumps(row, default=repr, allow_nan=True)
+        with self.engine.begin() as conn:
+            conn.execute(
+                QuarantinedRow.__table__.insert(),
+                [{"at_s": time.time(), "session_id": sid, "kind": str(kind)[:16], "row": text_row,
+                  "error": str(error)[:4000]}],
+            )
+
+    def quarantined(self) -> list[dict[str, Any]]:
+        """Every quarantined row (oldest first): ``{id, at_s, session_id, kind, row (text), error}``."""
+        with self.engine.connect() as conn:
+            rows = conn.execute(select(QuarantinedRow.__table__).order_by(QuarantinedRow.id)).mappings().all()
+        return [dict(r) for r in rows]
 
     def get_session(self, session_id: int) -> SessionInfo:
         with self._session() as db:
-            row = db.get(StudySession, int(session_id))
+            row = db.get(StudySession, _sid(session_id))
             if row is None:
                 raise StudyStoreError(f"unknown session {session_id}")
             n, t0, t1 = db.execute(
@@ -497,6 +730,8 @@ class StudyStore:
             return _session_info(row, (int(n or 0), t0, t1))
 
     def session_exists(self, session_id: int) -> bool:
+        if not isinstance(session_id, int) or not 0 <= session_id <= INT32_MAX:
+            return False
         with self._session() as db:
             return db.get(StudySession, int(session_id)) is not None
 
@@ -549,6 +784,16 @@ class StudyStore:
             raise StudyStoreError(f"unsupported database {self.engine.dialect.name}")
         return insert(table).on_conflict_do_nothing()
 
+    def last_sample(self, session_id: int) -> dict[str, Any] | None:
+        """The session's highest-``idx`` sample as ``{idx, t_s, wall_s, segment}``; None without samples."""
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(Sample.idx, Sample.t_s, Sample.wall_s, Sample.segment)
+                .where(Sample.session_id == _sid(session_id)).order_by(Sample.idx.desc()).limit(1)
+            ).first()
+        return None if row is None else {"idx": int(row.idx), "t_s": float(row.t_s), "wall_s": row.wall_s,
+                                         "segment": int(row.segment or 0)}
+
     def max_sample_idx(self, session_id: int) -> int:
         """Highest stored sample number of the session; -1 when it has none."""
         with self._session() as db:
@@ -575,7 +820,7 @@ class StudyStore:
             Sample.idx, Sample.t_s, Sample.psm1_distance_m, Sample.psm2_distance_m,
             Sample.psm1_tip_x, Sample.psm1_tip_y, Sample.psm1_tip_z,
             Sample.psm2_tip_x, Sample.psm2_tip_y, Sample.psm2_tip_z,
-            Sample.fitness, Sample.status,
+            Sample.fitness, Sample.status, Sample.segment,
         ]  # fmt: skip
         with self.engine.connect() as conn:
             rows = conn.execute(
@@ -592,17 +837,21 @@ class StudyStore:
             fitness=data[:, 10].copy(),
             status=np.nan_to_num(data[:, 11]).astype(np.int64),
             idx=data[:, 0].astype(np.int64),
+            segment=np.nan_to_num(data[:, 12]).astype(np.int64),
         )
 
     # ------------------------------------------------------------------------------ events
 
-    def add_event(self, session_id: int, kind: str, detail: Any = None, *, t_s: float | None = None) -> None:
-        self.add_samples((), [event_row(session_id, kind, detail, t_s=t_s)])
+    def add_event(
+        self, session_id: int, kind: str, detail: Any = None, *, t_s: float | None = None, wall_s: float | None = None
+    ) -> None:
+        self.add_samples((), [event_row(session_id, kind, detail, t_s=t_s, wall_s=wall_s)])
 
     def session_events(self, session_id: int) -> list[dict[str, Any]]:
+        """Events in logging order: ``{id, t_s (sample clock or None), wall_s, kind, detail}``."""
         with self._session() as db:
-            rows = db.scalars(select(Event).where(Event.session_id == int(session_id)).order_by(Event.id))
-            return [{"id": e.id, "t_s": e.t_s, "kind": e.kind, "detail": e.detail} for e in rows]
+            rows = db.scalars(select(Event).where(Event.session_id == _sid(session_id)).order_by(Event.id))
+            return [{"id": e.id, "t_s": e.t_s, "wall_s": e.wall_s, "kind": e.kind, "detail": e.detail} for e in rows]
 
     # --------------------------------------------------------------------------------- SUS
 
@@ -623,7 +872,10 @@ class StudyStore:
         score = sus_score(answers)  # validates the answers
         now = time.time() if submitted_at_s is None else float(submitted_at_s)
         with self._session() as db, db.begin():
-            if session_id is not None and db.get(StudySession, int(session_id)) is None:
+            if session_id is not None and (
+                not isinstance(session_id, int) or not 0 <= session_id <= INT32_MAX
+                or db.get(StudySession, int(session_id)) is None
+            ):
                 raise StudyStoreError(f"unknown session {session_id}")
             if db.get(Subject, subject_id) is None:
                 db.add(Subject(id=subject_id, created_at_s=now))
@@ -683,24 +935,63 @@ class StudyStore:
                         "SELECT (SELECT COUNT(*) FROM sessions), (SELECT MAX(id) FROM sessions),"
                         " (SELECT COUNT(*) FROM sessions WHERE ended_at_s IS NOT NULL),"
                         " (SELECT COUNT(*) FROM samples), (SELECT MAX(id) FROM sus_answers),"
-                        " (SELECT COUNT(*) FROM events)"
+                        " (SELECT COUNT(*) FROM events), (SELECT COUNT(*) FROM quarantine)"
                     )
                 ).one()
             )
 
 
-def event_row(session_id: int, kind: str, detail: Any = None, *, t_s: float | None = None) -> dict[str, Any]:
-    """An ``events`` row as a dict; ``kind`` is one of ``EVENT_KINDS`` or another ``EVENT_KIND_PATTERN`` name."""
+def event_row(
+    session_id: int, kind: str, detail: Any = None, *, t_s: float | None = None, wall_s: float | None = None
+) -> dict[str, Any]:
+    """An ``events`` row as a dict; ``kind`` is one of ``EVENT_KINDS`` or another ``EVENT_KIND_PATTERN`` name.
+
+    ``t_s``: the session's sample clock (None: unknown, e.g. before the first sample); ``wall_s``: wall clock
+    (default now). ``detail`` must be JSON within ``DETAIL_MAX_DEPTH`` / ``DETAIL_MAX_BYTES``."""
     if not isinstance(kind, str) or not _EVENT_RE.fullmatch(kind):
         raise StudyStoreError(
             f"event kind must be a lower-case identifier (e.g. {', '.join(EVENT_KINDS[:6])}); got {kind!r}"
         )
+    problem = detail_problem(detail)
+    if problem is not None:
+        raise StudyStoreError(problem)
     return {
-        "session_id": int(session_id),
-        "t_s": time.time() if t_s is None else float(t_s),
+        "session_id": check_int("session_id", session_id),
+        "t_s": check_float("event t_s", t_s, limit=TIME_LIMIT_S),
+        "wall_s": time.time() if wall_s is None else check_float("event wall_s", wall_s, limit=TIME_LIMIT_S),
         "kind": kind,
         "detail": detail,
     }
+
+
+def this_process() -> str:
+    """The ``owner`` of sessions this process records: ``pid:<pid>@<host>``."""
+    return f"pid:{os.getpid()}@{socket.gethostname()}"[:120]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def _sid(session_id: Any) -> int:
+    """A session ID for a query; an out-of-range one is unknown (``StudyStoreError``), never a driver overflow."""
+    if isinstance(session_id, bool) or not isinstance(session_id, (int, np.integer)) or not 0 <= int(session_id) <= INT32_MAX:
+        raise StudyStoreError(f"unknown session {session_id}")
+    return int(session_id)
+
+
+def _redacted(snapshot: dict[str, Any]) -> dict[str, Any]:
+    try:
+        from pipeline.config import redact_secrets
+    except ImportError:  # pragma: no cover - pipeline.config is part of this repository
+        raise StudyStoreError("pipeline.config is needed to redact secrets from a config snapshot") from None
+    return redact_secrets(dict(snapshot))
 
 
 def _session_info(row: StudySession, stats: tuple[int, float | None, float | None]) -> SessionInfo:
@@ -716,6 +1007,8 @@ def _session_info(row: StudySession, stats: tuple[int, float | None, float | Non
         config_snapshot=dict(row.config_snapshot or {}),
         sample_count=n,
         t_span_s=None if t0 is None or t1 is None else float(t1) - float(t0),
+        end_reason=row.end_reason,
+        owner=row.owner,
     )
 
 

@@ -9,6 +9,7 @@ import pytest
 from sqlalchemy import text
 
 from server.study.store import (
+    HEAD_REVISION,
     Base,
     StudyStore,
     StudyStoreError,
@@ -24,7 +25,7 @@ class TestMigrations:
 
         with store.engine.connect() as conn:
             assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == HEAD_REVISION
 
     def test_head_revision_constant(self):
         from alembic.script import ScriptDirectory
@@ -41,7 +42,7 @@ class TestMigrations:
         with store.engine.connect() as conn:
             assert conn.execute(text("SELECT COUNT(*) FROM alembic_version")).scalar() == 0
         run_migrations(store.engine)
-        assert current_revision(store.engine) == "0001"
+        assert current_revision(store.engine) == HEAD_REVISION
 
     def test_reopen_keeps_data(self, store_url):
         with StudyStore(store_url) as a:
