@@ -200,6 +200,11 @@ class SessionManager:
     def start(
         self, subject_id: str, modality: Modality, round: int, *, source: str, config_snapshot: dict
     ) -> ActiveSession:
+        from server.study.subject_id import subject_id_problem
+
+        problem = subject_id_problem(subject_id)  # the one rule, whatever the sink (NullSink included)
+        if problem is not None:
+            raise SessionError(problem)
         with self._lock:
             if self._active is not None:
                 raise SessionError(f"session {self._active.id} is already running; stop it first")

@@ -1,5 +1,5 @@
 // Coordinator page: the study's Table V, figures, per-subject values, sessions and exports (/api/study).
-import { api, ApiError, adoptUrlToken, getToken, setToken } from "./js/net.js";
+import { api, adoptUrlToken, getToken, setToken } from "./js/net.js";
 
 const $ = (id) => document.getElementById(id);
 const API = "/api/study";
@@ -75,6 +75,16 @@ async function download(path, fallbackName) {
   toast(`downloaded ${a.download}`);
 }
 
+/** FastAPI's 422 detail (a list, or the server's own string) -> one readable line. */
+function readable(message) {
+  try {
+    const detail = JSON.parse(message);
+    if (Array.isArray(detail)) return detail.map((d) => String(d.msg).replace(/^Value error, /, "")).join("; ");
+    if (typeof detail === "string") return detail;
+  } catch (err) { /* plain text */ }
+  return message;
+}
+
 function roundParam() {
   const r = $("round").value;
   return r === "last" ? "" : `?round=${encodeURIComponent(r)}`;
@@ -93,14 +103,21 @@ function renderSummary(report) {
       cell(row.text ? row.text.ar : fmt(row.ar_mean, row.decimals), "num"),
       cell(row.text ? row.text.p : fmtP(row.p_value), "num"),
       cell(row.stars, `stars ${row.stars === "ns" || row.stars === "n/a" ? "ns" : "sig"}`),
-      cell(String(row.n), "num"),
+      // n pairs (effective n: the pairs with a nonzero difference, the ones the test ranks).
+      cell(row.n_effective === undefined ? String(row.n) : `${row.n} (${row.n_effective})`, row.warning ? "num warn" : "num"),
     );
+    if (row.warning) tr.title = row.warning;
     body.append(tr);
   }
   const t = report.thresholds;
+  const warned = report.table.filter((r) => r.warning).map((r) => `${r.label}: ${r.warning}`);
+  const zero = report.table.length ? report.table[0].zero_method : null;
   $("summary-note").textContent =
     `${report.n_paired} of ${report.n_subjects} subjects did both modalities (SUS: ${report.n_sus_paired}). ` +
     `Risk area ${t.risk_m * 100} cm; collision: under ${t.collision_threshold_m * 100} cm for at least ${t.collision_min_s} s. ` +
+    "Distances as the subjects saw them (NO DATA samples excluded). " +
+    (zero ? `Wilcoxon zero_method "${zero}": zero differences are dropped; n (effective n). ` : "") +
+    (warned.length ? `Warnings: ${warned.join("; ")}. ` : "") +
     (report.excluded.length ? `Not paired: ${report.excluded.join("; ")}.` : "");
   $("m-subjects").textContent = report.n_subjects;
   $("m-paired").textContent = report.n_paired;
@@ -180,7 +197,8 @@ async function loadSessions() {
   try {
     sessions = await api(`${API}/sessions${subject ? `?subject_id=${encodeURIComponent(subject)}` : ""}`);
   } catch (err) {
-    if (!(err instanceof ApiError && err.status === 422)) toast(`sessions: ${err.message}`, "error");
+    // A 422 carries the server's subject-ID rule (server/study/subject_id.py): show it as it is.
+    toast(`sessions: ${readable(err.message)}`, "error");
     return;
   }
   $("m-sessions").textContent = sessions.length;
@@ -205,7 +223,7 @@ async function loadSessions() {
       cell(started.toLocaleString()),
       cell(fmtDuration(dur), "num"),
       cell(String(s.sample_count), "num"),
-      cell(s.open ? "open" : "stopped", s.open ? "open" : ""),
+      cell(s.open ? "open" : s.end_reason || "stopped", s.open || s.end_reason === "interrupted" ? "open" : ""),
     );
     const td = document.createElement("td");
     for (const f of ["csv", "parquet", "json"]) {

@@ -2,7 +2,7 @@
 import { api, ApiError, adoptUrlToken, setToken } from "./js/net.js";
 
 const $ = (id) => document.getElementById(id);
-const SUBJECT_RE = /^[A-Za-z0-9_-]{1,32}$/;
+// No subject-ID rule here: the server has the one rule (server/study/subject_id.py) and its 422 says why.
 let nItems = 10;
 
 adoptUrlToken();
@@ -94,7 +94,7 @@ $("sus-form").addEventListener("submit", async (ev) => {
   const modalityEl = document.querySelector('input[name="modality"]:checked');
   const answers = answered();
   const problems = [];
-  if (!SUBJECT_RE.test(subject)) problems.push("a subject ID of 1-32 letters, digits, _ or - (no names)");
+  if (!subject) problems.push("a subject ID");
   if (!modalityEl) problems.push("the system you rate (Control or AR)");
   const missing = answers.map((a, i) => (a === null ? i + 1 : null)).filter((k) => k !== null);
   for (const k of missing) $(`item-${k}`).classList.add("missing");

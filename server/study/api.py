@@ -13,7 +13,15 @@ which read that context; an app (or a test) may instead override them with
 State-changing routes (SUS submit, remote session start/stop, sample ingestion, events) and the exports
 (which hand out the study's data) depend on ``require_study_token``, which applies
 ``server.auth.require_token`` (the console's token policy in ``app.state.auth``); reading the lists,
-metrics, report and plots needs no token.
+metrics, report and plots needs no token. ``server.auth`` is imported plainly: if it cannot be imported,
+this module cannot either (fail closed, never an unprotected route).
+
+Input bounds (422 with the field's name and the rule): IDs and integers within the database's 32-bit
+columns, every number finite (``Infinity``/``NaN`` refused; ``null`` is "unknown"), times within
+``TIME_LIMIT_S``, lengths within ``LENGTH_LIMIT_M``, fitness 0..1, event ``detail`` at most
+``DETAIL_MAX_DEPTH`` deep and ``DETAIL_MAX_BYTES`` of JSON, subject IDs by ``server.study.subject_id``.
+Remote samples whose ``t_s`` decreases within a session's timeline segment answer 409 (a ``source`` event
+starts a new segment).
 
 Routes (all JSON unless stated):
     GET  /subjects                          subjects with session counts
@@ -32,6 +40,8 @@ Routes (all JSON unless stated):
     POST /sus                               submit one {subject_id, modality, answers[10], session_id?} -> score
     GET  /export/sessions/{id}?fmt=csv|parquet|json    one session (download)
     GET  /export/study?fmt=csv|parquet|json            the study as one ZIP (download)
+    GET  /health                            the writer's health (quarantined rows, errors) and open sessions
+    GET  /quarantine                        rows the database refused, with their errors
 
 Acknowledgement (``POST /sessions/{id}/samples``): the response is sent only after the batch's transaction
 has committed (``StudyRecorder.wait_committed``); ``acknowledged`` counts exactly those samples. A sample the
@@ -48,31 +58,29 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path as PathParam, Query, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from starlette.background import BackgroundTask
 
+from server.auth import require_token  # plainly: no module, no routes (fail closed)
 from server.study.store import (
     EVENT_KIND_PATTERN,
+    INT32_MAX,
+    LENGTH_LIMIT_M,
     SUBJECT_ID_PATTERN,
+    TIME_LIMIT_S,
     StudyStore,
     StudyStoreError,
+    detail_problem,
     validate_subject_id,
 )
+from server.study.subject_id import SUBJECT_ID_RULE
 from server.study.sus import SUS_ITEMS, SUS_SCALE, SusError, validate_answers
 
-def require_study_token(request: Request) -> None:
-    """``server.auth.require_token`` (the console's token policy in ``app.state.auth``).
 
-    Imported on first use: ``server.auth`` pulls in the whole pipeline configuration (Open3D), which a
-    process that only logs (``server.study.logserver``) does not need at start-up.
-    """
-    try:
-        from server.auth import require_token
-    except ImportError:  # pragma: no cover - the console's auth module is part of this repository
-        # TODO(console): without server.auth nothing is protected; keep it importable.
-        return None
+def require_study_token(request: Request) -> None:
+    """``server.auth.require_token`` (the console's token policy in ``app.state.auth``)."""
     require_token(request)
 
 
@@ -142,13 +150,27 @@ def _check_subject(v: Any) -> str:
         raise ValueError(str(exc)) from None
 
 
+Int32 = Annotated[int, Field(ge=0, le=INT32_MAX)]
+SessionId = Annotated[int, PathParam(ge=0, le=INT32_MAX, description=f"session ID, 0..{INT32_MAX}")]
+
+
+def _finite(name: str, v: float | None, limit: float, lo: float | None = None) -> float | None:
+    if v is None:
+        return None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number (null for unknown), got {v}")
+    if abs(v) > limit or (lo is not None and v < lo):
+        raise ValueError(f"{name} must be in {lo if lo is not None else -limit:g}..{limit:g}, got {v:g}")
+    return v
+
+
 class SusSubmission(BaseModel):
     model_config = ConfigDict(extra="forbid")
     subject_id: str
     modality: Literal["control", "ar"]
     answers: list[Any]
     """Ten integers 1..5, items 1..10 in order."""
-    session_id: int | None = None
+    session_id: Int32 | None = None
 
     @field_validator("subject_id", mode="before")
     @classmethod
@@ -170,7 +192,7 @@ class SessionStart(BaseModel):
     model_config = ConfigDict(extra="forbid")
     subject_id: str
     modality: Literal["control", "ar"]
-    round: int | None = Field(default=None, ge=0)
+    round: int | None = Field(default=None, ge=0, le=INT32_MAX)
     """None: the subject's next round in this modality."""
     source: str = Field(default="remote", max_length=200)
     config_snapshot: dict[str, Any] | None = None
@@ -180,30 +202,59 @@ class SessionStart(BaseModel):
     def _subject(cls, v: Any) -> str:
         return _check_subject(v)
 
+    @field_validator("config_snapshot")
+    @classmethod
+    def _snapshot(cls, v: dict[str, Any] | None) -> dict[str, Any] | None:
+        problem = None if v is None else detail_problem(v, max_depth=12, max_bytes=262144)
+        if problem:
+            raise ValueError(problem.replace("event detail", "config_snapshot"))
+        return v
+
 
 Vec3 = Annotated[list[float | None], Field(min_length=3, max_length=3)]
 
 
 class SampleIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    idx: int = Field(ge=0, le=2**31 - 1)
+    idx: int = Field(ge=0, le=INT32_MAX)
     """The client's sample number in this session (re-sending the same idx is a no-op)."""
     t_s: float
+    """Capture time, s (source clock); must not decrease within a session's segment (else 409)."""
     psm1_distance_m: float | None = None
     psm2_distance_m: float | None = None
     psm1_tip: Vec3 | None = None
     psm2_tip: Vec3 | None = None
     fitness: float | None = None
-    status: int = Field(default=0, ge=0, le=2**31 - 1)
-    frame_seq: int | None = None
+    status: int = Field(default=0, ge=0, le=INT32_MAX)
+    frame_seq: int | None = Field(default=None, ge=0, le=INT32_MAX)
     wall_s: float | None = None
 
     @field_validator("t_s")
     @classmethod
-    def _finite(cls, v: float) -> float:
+    def _time(cls, v: float) -> float:
         if not math.isfinite(v):
             raise ValueError("t_s must be a finite time in s")
-        return v
+        return _finite("t_s", v, TIME_LIMIT_S)
+
+    @field_validator("wall_s")
+    @classmethod
+    def _wall(cls, v: float | None) -> float | None:
+        return _finite("wall_s", v, TIME_LIMIT_S)
+
+    @field_validator("psm1_distance_m", "psm2_distance_m")
+    @classmethod
+    def _length(cls, v: float | None, info: Any) -> float | None:
+        return _finite(f"{info.field_name} (m)", v, LENGTH_LIMIT_M)
+
+    @field_validator("psm1_tip", "psm2_tip")
+    @classmethod
+    def _tip(cls, v: list[float | None] | None, info: Any) -> list[float | None] | None:
+        return None if v is None else [_finite(f"{info.field_name} coordinate (m)", c, LENGTH_LIMIT_M) for c in v]
+
+    @field_validator("fitness")
+    @classmethod
+    def _fitness(cls, v: float | None) -> float | None:
+        return _finite("fitness", v, 1.0, lo=0.0)
 
 
 class SampleBatch(BaseModel):
@@ -215,6 +266,15 @@ class EventIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: str = Field(pattern=EVENT_KIND_PATTERN)
     detail: Any = None
+    """Any JSON within the store's bounds (depth, size); ``source`` starts a new timeline segment."""
+
+    @field_validator("detail", mode="before")
+    @classmethod
+    def _bounded(cls, v: Any) -> Any:
+        problem = detail_problem(v)
+        if problem:
+            raise ValueError(problem)
+        return v
 
 
 def _not_found(exc: Exception) -> HTTPException:
@@ -230,14 +290,17 @@ def list_subjects(store: StoreDep) -> list[dict[str, Any]]:
 
 
 @router.get("/sessions")
-def list_sessions(
-    store: StoreDep, subject_id: Annotated[str | None, Query(pattern=SUBJECT_ID_PATTERN)] = None
-) -> list[dict[str, Any]]:
+def list_sessions(store: StoreDep, subject_id: Annotated[str | None, Query(max_length=200)] = None) -> list[dict[str, Any]]:
+    if subject_id is not None:
+        try:
+            validate_subject_id(subject_id)  # the one rule, its message (not a bare regex mismatch)
+        except StudyStoreError as exc:
+            raise HTTPException(422, str(exc)) from None
     return [s.to_dict() for s in store.list_sessions(subject_id=subject_id)]
 
 
 @router.get("/sessions/{session_id}")
-def get_session(session_id: int, store: StoreDep) -> dict[str, Any]:
+def get_session(session_id: SessionId, store: StoreDep) -> dict[str, Any]:
     try:
         info = store.get_session(session_id)
     except StudyStoreError as exc:
@@ -246,7 +309,7 @@ def get_session(session_id: int, store: StoreDep) -> dict[str, Any]:
 
 
 @router.get("/sessions/{session_id}/metrics")
-def session_metrics(session_id: int, store: StoreDep, cfg: CfgDep) -> dict[str, Any]:
+def session_metrics(session_id: SessionId, store: StoreDep, cfg: CfgDep) -> dict[str, Any]:
     from server.study.export import _jsonable
     from server.study.report import session_metrics_for
 
@@ -339,7 +402,8 @@ def report_markdown(store: StoreDep, cfg: CfgDep, round: str = "last") -> PlainT
 
 @router.get("/sus/items")
 def sus_items() -> dict[str, Any]:
-    return {"items": list(SUS_ITEMS), "scale": list(SUS_SCALE), "subject_id_pattern": SUBJECT_ID_PATTERN}
+    return {"items": list(SUS_ITEMS), "scale": list(SUS_SCALE), "subject_id_pattern": SUBJECT_ID_PATTERN,
+            "subject_id_rule": SUBJECT_ID_RULE}
 
 
 @router.get("/sus")
@@ -366,18 +430,30 @@ def submit_sus(body: SusSubmission, store: StoreDep) -> dict[str, Any]:
 @router.post("/sessions", status_code=201, dependencies=_auth)
 def start_session(body: SessionStart, store: StoreDep, recorder: RecorderDep) -> dict[str, Any]:
     rnd = body.round if body.round is not None else store.next_round(body.subject_id, body.modality)
-    sid = recorder.start_session(body.subject_id, body.modality, rnd, body.source, body.config_snapshot or {})
+    sid = recorder.start_session(
+        body.subject_id, body.modality, rnd, body.source, body.config_snapshot or {}, owner="remote"
+    )  # a remote client continues its session after a restart of this server: never closed as orphaned
     return store.get_session(sid).to_dict()
 
 
 @router.post("/sessions/{session_id}/samples", dependencies=_auth)
-def post_samples(session_id: int, body: SampleBatch, recorder: RecorderDep) -> dict[str, Any]:
+def post_samples(session_id: SessionId, body: SampleBatch, recorder: RecorderDep) -> dict[str, Any]:
+    from server.study.recorder import SampleOrderError
+
     try:
         tickets = recorder.record_samples(session_id, [s.model_dump(exclude_none=False) for s in body.samples])
+    except SampleOrderError as exc:
+        raise HTTPException(409, str(exc)) from None
     except StudyStoreError as exc:
-        code = 404 if "unknown session" in str(exc) else 409
-        raise HTTPException(code, str(exc)) from None
+        msg = str(exc)
+        code = 404 if "unknown session" in msg else 409 if "is stopped" in msg else 422
+        raise HTTPException(code, msg) from None
     if not recorder.wait_committed(tickets, timeout=10.0):
+        if recorder.last_committed_seq >= tickets.last:  # written, but some rows were refused (quarantined)
+            raise HTTPException(
+                422, f"the database refused some of these samples (quarantined, see GET {router.prefix}/quarantine): "
+                f"{recorder.last_error}"
+            )
         raise HTTPException(503, "the samples were not committed in time; re-send them (re-sending is safe)")
     idx = [s.idx for s in body.samples]
     return {
@@ -389,16 +465,16 @@ def post_samples(session_id: int, body: SampleBatch, recorder: RecorderDep) -> d
 
 
 @router.post("/sessions/{session_id}/events", status_code=201, dependencies=_auth)
-def post_event(session_id: int, body: EventIn, recorder: RecorderDep) -> dict[str, Any]:
+def post_event(session_id: SessionId, body: EventIn, recorder: RecorderDep) -> dict[str, Any]:
     try:
         ticket = recorder.log_event(session_id, body.kind, body.detail)
     except StudyStoreError as exc:
-        raise _not_found(exc) from None
+        raise (_not_found(exc) if "unknown session" in str(exc) else HTTPException(422, str(exc))) from None
     return {"committed": recorder.wait_committed(ticket, timeout=10.0)}
 
 
 @router.post("/sessions/{session_id}/stop", dependencies=_auth)
-def stop_session(session_id: int, store: StoreDep, recorder: RecorderDep) -> dict[str, Any]:
+def stop_session(session_id: SessionId, store: StoreDep, recorder: RecorderDep) -> dict[str, Any]:
     try:
         recorder.stop_session(session_id)
     except StudyStoreError as exc:
@@ -406,6 +482,24 @@ def stop_session(session_id: int, store: StoreDep, recorder: RecorderDep) -> dic
     except TimeoutError as exc:
         raise HTTPException(503, str(exc)) from None
     return store.get_session(session_id).to_dict()
+
+
+@router.get("/health")
+def health(store: StoreDep) -> dict[str, Any]:
+    """The writer's ``health()`` (None without a recorder), open and interrupted sessions, quarantined rows."""
+    rec = _context.recorder if _context is not None else None
+    sessions = store.list_sessions()
+    return {
+        "recorder": None if rec is None else rec.health(),
+        "open_sessions": [s.id for s in sessions if s.open],
+        "interrupted_sessions": [s.id for s in sessions if s.end_reason == "interrupted"],
+        "quarantined_rows": len(store.quarantined()),
+    }
+
+
+@router.get("/quarantine")
+def quarantine(store: StoreDep) -> list[dict[str, Any]]:
+    return store.quarantined()
 
 
 # ------------------------------------------------------------------------------------ export
@@ -420,7 +514,7 @@ def _fmt(fmt: str) -> str:
 
 
 @router.get("/export/sessions/{session_id}", dependencies=_auth)
-def export_session(session_id: int, store: StoreDep, cfg: CfgDep, fmt: str = "csv") -> Response:
+def export_session(session_id: SessionId, store: StoreDep, cfg: CfgDep, fmt: str = "csv") -> Response:
     from server.study.export import MEDIA_TYPES, session_bytes
 
     fmt = _fmt(fmt)
@@ -516,6 +610,6 @@ def attach_to_console(cfg: Any) -> ConsoleStudy:
     from server.study.recorder import StudyRecorder
 
     store = StudyStore(cfg.study.database_url)
-    recorder = StudyRecorder(store, cfg.study)
+    recorder = StudyRecorder(store, cfg.study, close_orphans=True)  # sessions a killed console left open
     set_study_context(store, recorder, cfg)
     return ConsoleStudy(store=store, recorder=recorder, router=router)

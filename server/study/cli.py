@@ -9,6 +9,10 @@
 
 Each takes ``--config FILE`` and ``--database-url URL`` (default ``[study] database_url``; the demo's default
 is a fresh ``DIR/demo_study.db``). Also runnable as ``python -m server.study ...``.
+
+Reading commands (``report``, ``export``) open an EXISTING store only: a missing SQLite file, or a database
+without the study's schema, exits 2 naming the path, and nothing is created (no file, no folder). Only
+``serve`` and ``demo`` (and the console, ``safear serve``) create a store.
 """
 
 from __future__ import annotations
@@ -55,7 +59,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from server.study.store import StudyStore
 
     cfg = _load(args)
-    with StudyStore(cfg.study.database_url) as store:
+    with StudyStore(cfg.study.database_url, create=False) as store:
         path = write_report(store, args.out, cfg, round=args.round, progress=not args.quiet)
     print(f"study report: {path}")
     return 0
@@ -66,7 +70,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from server.study.store import StudyStore, StudyStoreError
 
     cfg = _load(args)
-    with StudyStore(cfg.study.database_url) as store:
+    with StudyStore(cfg.study.database_url, create=False) as store:
         try:
             if args.session is not None:
                 path = export_session(store, args.session, args.out, args.format, cfg)
@@ -102,7 +106,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     cfg = _load(args)
     policy = make_policy(cfg, args.host)
     store = StudyStore(cfg.study.database_url)
-    recorder = StudyRecorder(store, cfg.study)
+    recorder = StudyRecorder(store, cfg.study, close_orphans=True)
     app = make_app(store, recorder, cfg, auth=policy)
     print(f"study pages: http://{args.host}:{args.port}/study.html  (SUS: /sus.html)")
     if policy.generated:
@@ -140,35 +144,40 @@ def add_study_parsers(sub: argparse._SubParsersAction) -> None:
     )
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults")
-        p.add_argument("--database-url", default=None, help="study database (default: [study] database_url)")
-        p.add_argument("--quiet", action="store_true", help="no progress bars")
+        p.add_argument("--config", type=Path, default=None,
+                       help="TOML file overriding config.toml defaults (default: none, the embedded config.toml)")
+        p.add_argument("--database-url", default=None,
+                       help="study database URL (default: [study] database_url, sqlite:///safear_study.db)")
+        p.add_argument("--quiet", action="store_true", help="no progress bars (default: show them)")
 
     p = study.add_parser("report", help="write report.md, box plots, SUS figure (PNG+SVG) and CSV into --out")
     common(p)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--round", type=_round, default="last", help="'last' (default, as the paper) or a round number")
+    p.add_argument("--out", type=Path, required=True, help="folder for the report (required; created if missing)")
+    p.add_argument("--round", type=_round, default="last", help="'last' or a round number (default: last, as the paper)")
     p.set_defaults(func=_guarded(cmd_report))
 
     p = study.add_parser("export", help="export the study (one ZIP) or one session (--session)")
     common(p)
-    p.add_argument("--out", type=Path, required=True, help="output file, or a directory to put it in")
-    p.add_argument("--format", choices=["csv", "parquet", "json"], default="csv")
-    p.add_argument("--session", type=int, default=None, help="export only this session")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output file (the format's extension is appended if missing: .zip, or .csv/.parquet/.json "
+                        "with --session), or an existing folder to put it in (required)")
+    p.add_argument("--format", choices=["csv", "parquet", "json"], default="csv", help="file format (default: csv)")
+    p.add_argument("--session", type=int, default=None, help="export only this session ID (default: the whole study)")
     p.set_defaults(func=_guarded(cmd_export))
 
     p = study.add_parser("demo", help="run N virtual subjects through both modalities and write the report")
     common(p)
-    p.add_argument("--subjects", type=_positive, default=10)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--rounds", type=_positive, default=1, help="rounds per modality (the report analyses the last)")
+    p.add_argument("--subjects", type=_positive, default=10, help="number of virtual subjects (default: 10)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the report and demo_study.db (required)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of subjects and noise (default: 0)")
+    p.add_argument("--rounds", type=_positive, default=1,
+                   help="rounds per modality; the report analyses the last (default: 1)")
     p.set_defaults(func=_guarded(cmd_demo))
 
     p = study.add_parser("serve", help="serve the coordinator and SUS pages without the console")
     common(p)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8010)
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default: 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8010, help="TCP port (default: 8010)")
     p.set_defaults(func=_guarded(cmd_serve))
 
 

@@ -564,7 +564,9 @@ def run_demo(
     rng = np.random.default_rng(seed)
     task, distance, task_source = _task_and_distance(cfg, seed)
     path = NominalPath(task, distance)
-    snapshot_cfg = cfg.model_dump(mode="json")
+    from pipeline.config import config_snapshot
+
+    snapshot_cfg = config_snapshot(cfg)  # secrets redacted (the store redacts again: one rule)
     store = StudyStore(database_url)
     recorder = StudyRecorder(store, cfg.study)
     try:
@@ -579,17 +581,21 @@ def run_demo(
             bar.set_postfix_str(f"{prof.subject_id} {modality}")
             session = SubjectModel(prof, path, distance, modality, np.random.default_rng(rng.integers(2**63))).run()
             round_no = store.next_round(prof.subject_id, modality)
+            # One clock: the virtual session runs on a virtual wall clock that starts now and advances with
+            # the samples (wall = wall0 + t), so its start, every event and its end lie on the samples' timeline
+            # (it is written faster than real time; real time would put the events after the stop).
+            wall0 = time.time()
             sid = recorder.start_session(
                 prof.subject_id,
                 modality,
                 round_no,
                 f"demo:virtual-subject ({task_source} task)",
                 {"config": snapshot_cfg, "virtual_subject": asdict(prof), "seed": seed},
+                started_at_s=wall0,
             )
-            wall0 = time.time()
             for result in _frame_results(session, wall0):
                 recorder.record_frame(sid, result)
-            recorder.stop_session(sid)
+            recorder.stop_session(sid, ended_at_s=wall0 + float(session["t"][-1]) + 1.0 / FPS)
             if r == rounds - 1:
                 gain = prof.sus_ar_gain if modality == "ar" else 0.0
                 score = prof.sus_base + gain + float(rng.normal(0.0, 2.0))

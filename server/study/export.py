@@ -3,6 +3,12 @@
 Units are the database's: metres, seconds (``t_s`` on the source clock; ``*_at_s``/``wall_s`` POSIX time);
 NaN/unknown is empty in CSV, null in Parquet and JSON.
 
+Clocks: ``t_s`` is always the source clock of the frames (samples, and events on the session's sample clock);
+``wall_s`` and ``*_at_s`` are always POSIX wall clock. ``status`` is the frame's flags by name
+(``OK`` or e.g. ``STALE|TRACKING_LOST``) with the integer beside it in ``status_code``. Files carry the
+extension their format implies: ``.csv``/``.parquet``/``.json`` for a session, ``.zip`` for the study (an
+``--out`` path without it gets it appended).
+
 One session (``export_session``):
 - ``csv``: its samples, one row per frame, led by ``session_id, subject_id, modality, round``.
 - ``parquet``: the same table; the session's record, metrics, events and config snapshot are in the file's
@@ -12,12 +18,14 @@ One session (``export_session``):
 
 The study (``export_study``): a ZIP with ``manifest.json`` and one file per table in the chosen format:
 ``subjects``, ``sessions`` (config snapshot as JSON text in CSV/Parquet), ``samples``, ``events``,
-``sus_answers`` and ``metrics`` (every stopped session's five metrics, SI units). ``load_study_export``
+``sus_answers``, ``metrics`` (every stopped session's five metrics, SI units, with the NO DATA counts and
+timeline segments) and ``quarantine`` (rows the database refused, with their errors). ``load_study_export``
 reads such a ZIP back into pandas DataFrames.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -34,14 +42,15 @@ from server.study.store import StudyStore
 
 Format = Literal["csv", "parquet", "json"]
 FORMATS: tuple[str, ...] = ("csv", "parquet", "json")
-STUDY_TABLES: tuple[str, ...] = ("subjects", "sessions", "samples", "events", "sus_answers", "metrics")
+STUDY_TABLES: tuple[str, ...] = ("subjects", "sessions", "samples", "events", "sus_answers", "metrics", "quarantine")
 _JSON_COLUMNS = {"sessions": ("config_snapshot",), "events": ("detail",)}
 EXPORT_VERSION = 1
 UNITS = {
     "distance": "m",
     "position": "m (ecm frame)",
-    "t_s": "s, source clock",
+    "t_s": "s, source clock (samples; events on the session's sample clock)",
     "wall_s / *_at_s": "s, POSIX time",
+    "status": "frame status flags by name ('|'-joined; OK when none); status_code: the same as an integer",
     "metrics": "SI: d_min_m, d_mean_m, path_length_m in m; execution_time_s in s",
 }
 MEDIA_TYPES = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet", "json": "application/json", "zip": "application/zip"}
@@ -82,14 +91,42 @@ def metrics_frame(store: StudyStore, cfg: Any = None, *, session_ids: list[int] 
             continue
         m = session_metrics_for(store, info.id, cfg)
         rows.append({"session_id": info.id, "subject_id": info.subject_id, "modality": info.modality,
-                     "round": info.round, **m.to_dict()})
-    cols = ["session_id", "subject_id", "modality", "round", "d_min_m", "d_mean_m", "n_collisions",
-            "path_length_m", "execution_time_s", "n_samples"]
+                     "round": info.round, "end_reason": info.end_reason, **m.to_dict()})
+    from server.study.metrics import SessionMetrics
+
+    cols = ["session_id", "subject_id", "modality", "round", "end_reason",
+            *[f.name for f in dataclasses.fields(SessionMetrics)]]
     return pd.DataFrame(rows, columns=cols)
 
 
+def status_names(code: Any) -> str:
+    """``pipeline.types.Status`` flags by name, ``|``-joined (``OK`` for 0); unknown bits as ``BIT<k>``."""
+    from pipeline.types import Status
+
+    code = int(code)
+    names = [f.name for f in Status if f.value and code & f.value]
+    known = 0
+    for f in Status:
+        known |= f.value
+    names += [f"BIT{k}" for k in range(32) if code & (1 << k) and not known & (1 << k)]
+    return "|".join(names) if names else "OK"
+
+
+def _named_status(frame: pd.DataFrame) -> pd.DataFrame:
+    if "status" in frame:
+        codes = frame["status"].astype("int64")
+        pos = frame.columns.get_loc("status")
+        frame = frame.drop(columns=["status"])
+        frame.insert(pos, "status", [status_names(c) for c in codes])
+        frame.insert(pos + 1, "status_code", codes.to_numpy())
+    return frame
+
+
 def _table(store: StudyStore, name: str, cfg: Any) -> pd.DataFrame:
-    return metrics_frame(store, cfg) if name == "metrics" else store.table_frame(name)
+    if name == "metrics":
+        return metrics_frame(store, cfg)
+    frame = store.table_frame(name)
+    return _named_status(frame) if name == "samples" else frame
 
 
 def _frame_bytes(frame: pd.DataFrame, fmt: str, table: str, *, metadata: dict[str, Any] | None = None) -> bytes:
@@ -125,7 +162,7 @@ def session_bytes(store: StudyStore, session_id: int, fmt: Format = "csv", cfg: 
 
     _check_format(fmt)
     info = store.get_session(session_id)  # raises StudyStoreError when unknown
-    samples = store.table_frame("samples", session_id=session_id)
+    samples = _named_status(store.table_frame("samples", session_id=session_id))
     samples.insert(1, "subject_id", info.subject_id)
     samples.insert(2, "modality", info.modality)
     samples.insert(3, "round", info.round)
@@ -153,9 +190,16 @@ def export_session(
     out = Path(out_path)
     if out.is_dir():
         out = out / name
+    out = with_extension(out, f".{fmt}")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(data)
     return out
+
+
+def with_extension(path: Path, ext: str) -> Path:
+    """``path`` ending in ``ext`` (case-insensitive): appended when missing (``study`` -> ``study.zip``,
+    ``study.csv`` -> ``study.csv.zip``), so the file says what it is."""
+    return path if path.name.lower().endswith(ext.lower()) else path.with_name(path.name + ext)
 
 
 # ------------------------------------------------------------------------------------- study
@@ -170,6 +214,7 @@ def export_study(store: StudyStore, out_path: str | Path, fmt: Format = "csv", c
     out = Path(out_path)
     if out.is_dir():
         out = out / f"safear_study_{fmt}.zip"
+    out = with_extension(out, ".zip")
     out.parent.mkdir(parents=True, exist_ok=True)
     counts = {}
     with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", delete=False) as tmp:

@@ -17,9 +17,9 @@ import sys
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m server.study.logserver", description=__doc__.splitlines()[0])
-    ap.add_argument("--database-url", required=True)
-    ap.add_argument("--host", default="127.0.0.1")
-    ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--database-url", required=True, help="study database URL (required)")
+    ap.add_argument("--host", default="127.0.0.1", help="loopback interface to bind (default: 127.0.0.1)")
+    ap.add_argument("--port", type=int, default=0, help="TCP port; 0 picks a free one (default: 0)")
     args = ap.parse_args(argv)
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     from server.study.store import StudyStore
 
     store = StudyStore(args.database_url)
-    recorder = StudyRecorder(store)
+    recorder = StudyRecorder(store, close_orphans=True)
     app = make_app(store, recorder, auth=False)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

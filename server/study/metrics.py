@@ -6,6 +6,18 @@ same computation over chunks of samples. No storage here: ``StudyStore.session_a
 Units: metres and seconds in and out. "Left" is PSM2 and "right" is PSM1, as in the paper; the metrics treat
 the two instruments symmetrically, so the order of the arguments does not matter.
 
+What the subject could see: the metrics are computed over the distances the console DISPLAYED. A sample
+whose gauge showed NO DATA - the distance was unknown (NaN), or its inputs were missing, corrupt or stale
+(``server.sessions.no_data_flags``: the rule the console's ``engine.instrument_json`` applies) - is excluded
+from D_min, D_mean and N_c and counted (``SessionMetrics.no_data_psm1`` / ``no_data_psm2``). The caller passes
+the ``psm1_shown`` / ``psm2_shown`` masks (``report.session_metrics_for`` derives them from the stored status
+flags with ``server.sessions.shown_mask``); without them every known distance counts as shown.
+
+Timeline segments: a session's samples may form several segments (a source switch starts a new one; a
+stored backwards step in time is also a boundary, for data written before that rule). N_c and S_p are
+computed within each segment (an episode or a path never joins two segments), T_exe is the sum of the
+segments' spans, D_min and D_mean pool every segment. ``n_segments`` and ``n_clock_steps`` say what was found.
+
 Unknown values: a distance of NaN means the pipeline did not know it (NO DATA on the gauge).
 - ``d_min`` and ``d_mean`` ignore NaN samples (NaN only when no sample is known).
 - In ``collision_count`` a NaN sample BREAKS an episode: contact must be *observed* for the whole second.
@@ -172,9 +184,37 @@ class SessionMetrics:
     path_length_m: float
     execution_time_s: float
     n_samples: int = 0
+    no_data_psm1: int = 0
+    no_data_psm2: int = 0
+    """Samples whose gauge showed NO DATA (excluded from D_min, D_mean, N_c), per instrument."""
+    hidden_psm1: int = 0
+    hidden_psm2: int = 0
+    """Of those, samples with a computed distance the console did not show (stale or missing inputs)."""
+    n_segments: int = 1
+    """Timeline segments (source switches and backwards time steps split a session); 0 without samples."""
+    n_clock_steps: int = 0
+    """Backwards time steps found inside a stored segment (an anomaly: the metrics treat each as a boundary)."""
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
+
+
+def segment_bounds(t: np.ndarray, segment: np.ndarray | None = None) -> tuple[list[tuple[int, int]], int]:
+    """Split samples (in sample order) into runs ``[start, stop)`` where ``segment`` is constant and ``t`` does
+    not decrease; returns the runs and the number of backwards steps found inside a segment."""
+    t = np.asarray(t, dtype=np.float64)
+    n = t.shape[0]
+    if n == 0:
+        return [], 0
+    seg = np.zeros(n, dtype=np.int64) if segment is None else np.asarray(segment, dtype=np.int64)
+    if seg.shape != (n,):
+        raise ValueError(f"segment must be (N,) = ({n},), got {seg.shape}")
+    back = np.diff(t) < 0
+    switch = np.diff(seg) != 0
+    steps = int(np.count_nonzero(back & ~switch))
+    cuts = np.flatnonzero(back | switch) + 1
+    edges = [0, *cuts.tolist(), n]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:])], steps
 
 
 def session_metrics(
@@ -187,18 +227,50 @@ def session_metrics(
     risk_m: float = 0.03,
     collision_threshold_m: float = 0.005,
     collision_min_s: float = 1.0,
+    psm1_shown: np.ndarray | None = None,
+    psm2_shown: np.ndarray | None = None,
+    segment: np.ndarray | None = None,
 ) -> SessionMetrics:
-    """All five metrics of one session from its (N,) times, (N,) distances and (N, 3) tips."""
-    t = _times(t, np.asarray(psm1_distance_m).shape[0])
+    """All five metrics of one session from its (N,) times, (N,) distances and (N, 3) tips.
+
+    Args:
+        psm1_shown, psm2_shown: (N,) bool, the console displayed that distance (module doc); None: all known.
+        segment: (N,) int timeline segment per sample; None: one segment (backwards steps still split it).
+    """
+    d1 = _distances(psm1_distance_m, "psm1_distance_m").copy()
+    d2 = _distances(psm2_distance_m, "psm2_distance_m").copy()
+    t = np.asarray(t, dtype=np.float64)
+    if t.ndim != 1 or t.shape[0] != d1.shape[0] or d2.shape[0] != d1.shape[0]:
+        raise ValueError(f"t {t.shape}, psm1 {d1.shape} and psm2 {d2.shape} must be (N,) of one N")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t must be finite")
+    counts = []
+    for d, shown in ((d1, psm1_shown), (d2, psm2_shown)):
+        known = np.isfinite(d)
+        vis = known if shown is None else (np.asarray(shown, dtype=bool) & known)
+        counts.append((int(np.count_nonzero(~vis)), int(np.count_nonzero(known & ~vis))))
+        d[~vis] = np.nan
+    tip1, tip2 = _tips(psm1_tip_ecm, "psm1_tip_ecm"), _tips(psm2_tip_ecm, "psm2_tip_ecm")
+    runs, steps = segment_bounds(t, segment)
+    n_c = sum(
+        n_collisions(t[a:b], d1[a:b], d2[a:b], threshold_m=collision_threshold_m, min_duration_s=collision_min_s)
+        for a, b in runs
+    )
+    s_p = sum(path_length(tip1[a:b], tip2[a:b]) for a, b in runs)
+    t_exe = sum(execution_time(t[a:b]) for a, b in runs) if runs else float("nan")
     return SessionMetrics(
-        d_min_m=d_min(psm1_distance_m, psm2_distance_m),
-        d_mean_m=d_mean(psm1_distance_m, psm2_distance_m, risk_m=risk_m),
-        n_collisions=n_collisions(
-            t, psm1_distance_m, psm2_distance_m, threshold_m=collision_threshold_m, min_duration_s=collision_min_s
-        ),
-        path_length_m=path_length(psm1_tip_ecm, psm2_tip_ecm),
-        execution_time_s=execution_time(t),
+        d_min_m=d_min(d1, d2),
+        d_mean_m=d_mean(d1, d2, risk_m=risk_m),
+        n_collisions=int(n_c),
+        path_length_m=float(s_p),
+        execution_time_s=float(t_exe),
         n_samples=int(t.shape[0]),
+        no_data_psm1=counts[0][0],
+        no_data_psm2=counts[1][0],
+        hidden_psm1=counts[0][1],
+        hidden_psm2=counts[1][1],
+        n_segments=len(runs),
+        n_clock_steps=steps,
     )
 
 
@@ -302,7 +374,7 @@ class SessionMetricsAccumulator:
 
     def aggregate(self) -> SessionMetrics:
         if self._n == 0:
-            return SessionMetrics(float("nan"), float("nan"), 0, 0.0, float("nan"), 0)
+            return SessionMetrics(float("nan"), float("nan"), 0, 0.0, float("nan"), 0, n_segments=0)
         tail = 0.0 if self._prev_t is None else self._last_t - self._prev_t
         return SessionMetrics(
             d_min_m=self._min if np.isfinite(self._min) else float("nan"),

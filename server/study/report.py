@@ -3,7 +3,11 @@ box plots and SUS figure, as Markdown, PNG/SVG and CSV.
 
 Which sessions count: for every subject and modality, the session of the LAST round (the paper analysed the
 last of three rounds to avoid the learning curve; ``round=N`` picks round N instead) among the sessions that
-were stopped and have samples. A subject enters the paired tests only with a session in BOTH modalities;
+were stopped and have samples (an ``interrupted`` session - its recording process died - is listed, not
+analysed). Metrics are over what the subject could see (``metrics`` module doc): NO DATA samples are excluded
+and their count is in the per-subject table; timeline anomalies (segments, backwards steps) are listed.
+Each Table V row states its effective n (zero differences dropped), the zero method and a warning when no p
+below 0.05 is possible (``stats`` module doc). A subject enters the paired tests only with a session in BOTH modalities;
 SUS pairs need a questionnaire for both (the newest per subject and modality).
 
 Units: the database holds metres and seconds; the report shows cm and s like the paper's Table V.
@@ -22,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 
 from server.study.metrics import SessionMetrics, session_metrics
-from server.study.stats import PairedTest, wilcoxon_paired
+from server.study.stats import ZERO_METHOD, PairedTest, wilcoxon_paired
 from server.study.store import SessionInfo, StudyStore
 
 RoundChoice = int | Literal["last"]
@@ -67,7 +71,11 @@ def _study_cfg(cfg: Any):
 
 
 def session_metrics_for(store: StudyStore, session_id: int, cfg: Any = None) -> SessionMetrics:
-    """The five metrics of one stored session, with ``[study]``'s thresholds."""
+    """The five metrics of one stored session, with ``[study]``'s thresholds, over what the subject could
+    see: each sample's displayed distance follows from its stored status flags (``server.sessions.shown_mask``,
+    the console's own rule), so NO DATA samples are excluded and counted. Per timeline segment (metrics doc)."""
+    from server.sessions import shown_mask
+
     scfg = _study_cfg(cfg)
     arr = store.session_arrays(session_id)
     return session_metrics(
@@ -79,6 +87,9 @@ def session_metrics_for(store: StudyStore, session_id: int, cfg: Any = None) -> 
         risk_m=scfg.risk_m,
         collision_threshold_m=scfg.collision_threshold_m,
         collision_min_s=scfg.collision_min_s,
+        psm1_shown=shown_mask(arr.psm1_distance_m, arr.status, "psm1"),
+        psm2_shown=shown_mask(arr.psm2_distance_m, arr.status, "psm2"),
+        segment=arr.segment,
     )
 
 
@@ -167,6 +178,10 @@ def _table_row(key: str, label: str, unit: str, decimals: int, test: PairedTest)
         "p_value": _finite(test.p_value),
         "stars": test.stars,
         "n": test.n,
+        "n_effective": test.n_effective,
+        "zero_method": test.zero_method,
+        "min_p": test.min_p,
+        "warning": test.warning,
         # The strings report.md prints, so that the coordinator page shows exactly the same digits.
         "text": {
             "control": _fmt(_finite(test.mean_control), decimals),
@@ -174,6 +189,12 @@ def _table_row(key: str, label: str, unit: str, decimals: int, test: PairedTest)
             "p": "–" if _finite(test.p_value) is None else _fmt_p(test.p_value),
         },
     }
+
+
+def _n_cell(row: dict[str, Any]) -> str:
+    """``n``, or ``n (effective n)`` when the test dropped pairs with a zero difference."""
+    n, eff = row["n"], row["n_effective"]
+    return str(n) if eff == n or n == 0 else f"{n} ({eff})"
 
 
 def _finite(x: float) -> float | None:
@@ -190,6 +211,11 @@ def _subject_dict(row: SubjectRow) -> dict[str, Any]:
             "round": s.round,
             **{spec.key: _finite(float(getattr(m, spec.attr)) * spec.scale) for spec in METRICS},
             "sus": row.sus.get(modality),
+            "n_samples": m.n_samples,
+            "no_data_psm1": m.no_data_psm1,
+            "no_data_psm2": m.no_data_psm2,
+            "n_segments": m.n_segments,
+            "n_clock_steps": m.n_clock_steps,
         }
         if s is None and modality in row.sus:
             out[modality] = {"sus": row.sus[modality]}
@@ -200,7 +226,7 @@ def select_sessions(sessions: list[SessionInfo], round: RoundChoice = "last") ->
     """The analysed session per ``(subject, modality)``: stopped, with samples, of the chosen round."""
     chosen: dict[tuple[str, str], SessionInfo] = {}
     for s in sessions:
-        if s.open or s.sample_count == 0:
+        if s.open or s.sample_count == 0 or s.end_reason == "interrupted":
             continue
         if round != "last" and s.round != round:
             continue
@@ -233,6 +259,20 @@ def analyse_study(store: StudyStore, cfg: Any = None, *, round: RoundChoice = "l
         missing = [MODALITY_LABEL[m] for m in ("control", "ar") if m not in row.metrics]
         if missing:
             excluded.append(f"{row.subject_id}: no analysed {' or '.join(missing)} session (not in the paired tests)")
+    interrupted = [s for s in sessions if s.end_reason == "interrupted"]
+    if interrupted:
+        excluded.append(
+            "sessions interrupted (their recording process died; not analysed): "
+            + ", ".join(f"{s.id} ({s.subject_id}, {s.modality})" for s in interrupted)
+        )
+    for row in subjects:
+        for modality, m in row.metrics.items():
+            if m.n_clock_steps or m.n_segments > 1:
+                excluded.append(
+                    f"{row.subject_id} {MODALITY_LABEL[modality]} (session {row.sessions[modality].id}): timeline in "
+                    f"{m.n_segments} segments ({m.n_clock_steps} backwards time steps inside a segment); metrics "
+                    "computed per segment, T_exe is the sum of the segments (still analysed)"
+                )
     open_sessions = [s for s in sessions if s.open]
     if open_sessions:
         excluded.append(
@@ -436,13 +476,16 @@ def write_csvs(results: StudyResults, out_dir: Path) -> list[Path]:
     summary = out_dir / "summary.csv"
     _write_csv(
         summary,
-        ["metric", "unit", "control_mean", "control_sd", "ar_mean", "ar_sd", "wilcoxon_statistic", "p_value", "stars", "n_pairs"],
+        ["metric", "unit", "control_mean", "control_sd", "ar_mean", "ar_sd", "wilcoxon_statistic", "p_value", "stars",
+         "n_pairs", "n_effective", "zero_method", "min_possible_p", "warning"],
         [[r["label"], r["unit"], r["control_mean"], r["control_sd"], r["ar_mean"], r["ar_sd"], r["statistic"],
-          r["p_value"], r["stars"], r["n"]] for r in results.table()],
+          r["p_value"], r["stars"], r["n"], r["n_effective"], r["zero_method"], r["min_p"], r["warning"] or ""]
+         for r in results.table()],
     )
     per_subject = out_dir / "subjects.csv"
     header = ["subject_id", "modality", "session_id", "round", "paired", "n_samples"]
-    header += [f"{m.key}_{m.unit}" if m.unit else m.key for m in METRICS] + ["sus"]
+    header += [f"{m.key}_{m.unit}" if m.unit else m.key for m in METRICS] + ["sus", "no_data_psm1", "no_data_psm2",
+                                                                          "n_segments"]
     rows = []
     for row in results.subjects:
         for modality in ("control", "ar"):
@@ -454,6 +497,7 @@ def write_csvs(results: StudyResults, out_dir: Path) -> list[Path]:
                  m.n_samples if m else None]
                 + [(_finite(float(getattr(m, spec.attr)) * spec.scale) if m else None) for spec in METRICS]
                 + [row.sus.get(modality)]
+                + ([m.no_data_psm1, m.no_data_psm2, m.n_segments] if m else [None, None, None])
             )
     _write_csv(per_subject, header, rows)
     sus = out_dir / "sus.csv"
@@ -479,18 +523,27 @@ def report_markdown(results: StudyResults) -> str:
         "",
         "## Average values and p values (paper's Table V)",
         "",
-        "Means over the subjects that did both modalities; p: two-sided Wilcoxon signed-rank test (paired, scipy).",
+        "Means over the subjects that did both modalities; p: two-sided Wilcoxon signed-rank test (paired, "
+        f"scipy.stats.wilcoxon, zero_method=\"{ZERO_METHOD}\": pairs with a zero difference are dropped, so the "
+        "test's effective n can be smaller than n). Distances are what the subjects could see: samples whose "
+        "gauge showed NO DATA are excluded (counted per subject below).",
         "",
-        "| Metric | Control | AR (Experiment) | P value | Significance | n |",
+        "| Metric | Control | AR (Experiment) | P value | Significance | n (effective n, if smaller) |",
         "|---|---:|---:|---:|:---:|---:|",
     ]
+    warnings = []
     for r in results.table():
         label = f"{r['label']} ({r['unit']})" if r["unit"] else r["label"]
         p = "–" if r["p_value"] is None else _fmt_p(r["p_value"])
         stars = r["stars"].replace("*", "\\*")
         lines.append(
-            f"| {label} | {_fmt(r['control_mean'], r['decimals'])} | {_fmt(r['ar_mean'], r['decimals'])} | {p} | {stars} | {r['n']} |"
+            f"| {label} | {_fmt(r['control_mean'], r['decimals'])} | {_fmt(r['ar_mean'], r['decimals'])} | {p} | {stars} "
+            f"| {_n_cell(r)} |"
         )
+        if r["warning"]:
+            warnings.append(f"- **{r['label']}**: {r['warning']}.")
+    if warnings:
+        lines += ["", "Warnings (small samples):", "", *warnings]
     lines += [
         "",
         f"Significance: {STARS_LEGEND}.",
@@ -512,8 +565,8 @@ def report_markdown(results: StudyResults) -> str:
         "",
         "| Subject | Modality | Session | Round | " + " | ".join(
             f"{m.symbol} ({m.unit})" if m.unit else m.symbol for m in METRICS
-        ) + " | SUS |",
-        "|---|---|---:|---:|" + "---:|" * len(METRICS) + "---:|",
+        ) + " | SUS | NO DATA (PSM1 / PSM2 of samples) |",
+        "|---|---|---:|---:|" + "---:|" * len(METRICS) + "---:|---:|",
     ]
     for row in results.subjects:
         for modality in ("control", "ar"):
@@ -524,9 +577,10 @@ def report_markdown(results: StudyResults) -> str:
                 _fmt(_finite(float(getattr(m, spec.attr)) * spec.scale), spec.decimals) if m else "–" for spec in METRICS
             ]
             sus = row.sus.get(modality)
+            no_data = f"{m.no_data_psm1} / {m.no_data_psm2} of {m.n_samples}" if m else "–"
             lines.append(
                 f"| {row.subject_id} | {MODALITY_LABEL[modality]} | {s.id if s else '–'} | {s.round if s else '–'} | "
-                + " | ".join(cells) + f" | {_fmt(sus, 1)} |"
+                + " | ".join(cells) + f" | {_fmt(sus, 1)} | {no_data} |"
             )
     if results.excluded:
         lines += ["", "## Not in the paired analysis", ""] + [f"- {e}" for e in results.excluded]

@@ -542,9 +542,19 @@ class StudyStore:
         if self.is_sqlite:
             event.listen(self.engine, "connect", _sqlite_pragmas)
         self._sessionmaker = sessionmaker(self.engine, expire_on_commit=False)
-        if not create and current_revision(self.engine) is None:
-            self.engine.dispose()
-            raise StudyStoreMissing(f"{self!r} holds no SafeAR study (no schema revision); nothing was created")
+        if not create:
+            try:
+                with self.engine.connect():
+                    pass
+            except OperationalError as exc:  # server down, wrong password, unreadable file, ...
+                self.engine.dispose()
+                reason = str(getattr(exc, "orig", exc) or exc).strip().splitlines()
+                raise StudyStoreError(
+                    f"cannot open the study database {self!r}: {reason[0] if reason else type(exc).__name__}"
+                ) from None
+            if current_revision(self.engine) is None:
+                self.engine.dispose()
+                raise StudyStoreMissing(f"{self!r} holds no SafeAR study (no schema revision); nothing was created")
         if migrate and current_revision(self.engine) != HEAD_REVISION:
             try:
                 run_migrations(self.engine)
@@ -851,7 +861,8 @@ class StudyStore:
         """Events in logging order: ``{id, t_s (sample clock or None), wall_s, kind, detail}``."""
         with self._session() as db:
             rows = db.scalars(select(Event).where(Event.session_id == _sid(session_id)).order_by(Event.id))
-            return [{"id": e.id, "t_s": e.t_s, "wall_s": e.wall_s, "kind": e.kind, "detail": e.detail} for e in rows]
+            return [{"id": e.id, "t_s": e.t_s, "wall_s": e.wall_s, "kind": e.kind, "detail": readable_detail(e.detail)}
+                    for e in rows]
 
     # --------------------------------------------------------------------------------- SUS
 
@@ -922,7 +933,11 @@ class StudyStore:
         order = [c for c in tab.primary_key.columns]
         with self.engine.connect() as conn:
             rows = conn.execute(query.order_by(*order)).mappings().all()
-        frame = pd.DataFrame([dict(r) for r in rows], columns=[c.name for c in tab.columns])
+        records = [dict(r) for r in rows]
+        if table == "events":  # a detail stored before the bounds existed must not break an export
+            for r in records:
+                r["detail"] = readable_detail(r["detail"])
+        frame = pd.DataFrame(records, columns=[c.name for c in tab.columns])
         return frame
 
     def fingerprint(self) -> tuple[int, ...]:
@@ -962,6 +977,19 @@ def event_row(
         "kind": kind,
         "detail": detail,
     }
+
+
+def readable_detail(detail: Any) -> Any:
+    """An event ``detail`` as stored, or - for one beyond the bounds (stored before they were enforced) - a
+    short dict saying so, so that reading a session never fails (``RecursionError`` in an encoder)."""
+    problem = detail_problem(detail, max_bytes=10 * DETAIL_MAX_BYTES)
+    if problem is None:
+        return detail
+    try:
+        prefix = json.dumps(detail, default=str)[:500]
+    except (RecursionError, ValueError, TypeError):
+        prefix = ""
+    return {"unreadable_detail": problem, "json_prefix": prefix}
 
 
 def this_process() -> str:

@@ -42,7 +42,11 @@ def _assert_samples_equal(frame: pd.DataFrame, store, sid: int) -> None:
     np.testing.assert_allclose(frame["psm1_distance_m"].to_numpy(float), arr.psm1_distance_m, equal_nan=True)
     np.testing.assert_allclose(frame[["psm2_tip_x", "psm2_tip_y", "psm2_tip_z"]].to_numpy(float), arr.psm2_tip_ecm,
                                equal_nan=True)  # fmt: skip
-    assert frame["status"].tolist() == arr.status.tolist()
+    # Status by name (issue 15), its integer beside it.
+    assert frame["status_code"].tolist() == arr.status.tolist()
+    from server.study.export import status_names
+
+    assert frame["status"].tolist() == [status_names(c) for c in arr.status.tolist()]
 
 
 class TestSession:
@@ -89,10 +93,14 @@ def test_study_zip_round_trip(filled, tmp_path, fmt):
     assert path.name == f"safear_study_{fmt}.zip"
     with zipfile.ZipFile(path) as zf:
         names = set(zf.namelist())
-    assert names == {"manifest.json"} | {f"{t}.{fmt}" for t in ("subjects", "sessions", "samples", "events", "sus_answers", "metrics")}
+    assert names == {"manifest.json"} | {f"{t}.{fmt}" for t in ("subjects", "sessions", "samples", "events", "sus_answers", "metrics", "quarantine")}
     back = load_study_export(path)
     for table in ("subjects", "sessions", "samples", "events", "sus_answers"):
         original = store.table_frame(table)
+        if table == "samples":  # exported with the status by name and status_code beside it (issue 15)
+            from server.study.export import _named_status
+
+            original = _named_status(original)
         got = back[table]
         assert len(got) == len(original), table
         assert list(got.columns) == list(original.columns), table

@@ -238,6 +238,17 @@ function renderPanels() {
   $("session-info").textContent = s
     ? `Session #${s.id} running since ${new Date(s.started_ms).toLocaleTimeString()} (${s.modality === "control" ? "Control: surgeon sees the plain image" : "AR"}).`
     : "No session running.";
+  // The study log's own failures (rows refused and quarantined, the database unreachable): never silent.
+  const sink = serverState && serverState.session;
+  if (sink && sink.sink_errors > 0) {
+    const h = sink.sink_health || {};
+    $("session-info").textContent += ` Study log: ${sink.sink_errors} error${sink.sink_errors > 1 ? "s" : ""}` +
+      `${h.quarantined ? ` (${h.quarantined} rows quarantined)` : ""}${h.retrying ? ", database unreachable, retrying" : ""}` +
+      `${sink.last_sink_error ? `: ${sink.last_sink_error}` : ""}.`;
+    $("session-info").classList.add("bad");
+  } else {
+    $("session-info").classList.remove("bad");
+  }
   $("btn-start").disabled = !!s;
   $("btn-stop").disabled = !s;
 
