@@ -26,7 +26,7 @@ from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, W
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -35,7 +35,7 @@ from server import build_web
 from server.auth import AuthPolicy, make_policy, require_token
 from server.engine import STREAMS, FramePacket, LoopStopped, PerceptionLoop, pack_frame
 from server.sessions import SessionError, SessionSink
-from server.study.subject_id import SUBJECT_ID_RULE
+from server.study.subject_id import SUBJECT_ID_RULE, check_subject_id
 
 log = logging.getLogger("safear.app")
 
@@ -53,8 +53,8 @@ class _Strict(BaseModel):
 
 
 class SessionStart(_Strict):
-    subject_id: Annotated[str, StringConstraints(strip_whitespace=True, max_length=200)] = Field(
-        description=f"Pseudonymous subject ID: {SUBJECT_ID_RULE} (checked by the session manager: 409)"
+    subject_id: Annotated[str, StringConstraints(strip_whitespace=True), AfterValidator(check_subject_id)] = Field(
+        description=f"Pseudonymous subject ID: {SUBJECT_ID_RULE}"
     )
     modality: Literal["control", "ar"]
     round: Annotated[int, Field(ge=1, le=1000, strict=True)]

@@ -59,7 +59,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path as PathParam, Query, Request, Response
-from fastapi.responses import FileResponse, HTMLResponse, PlainTextResponse
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from starlette.background import BackgroundTask
 
@@ -75,7 +76,7 @@ from server.study.store import (
     detail_problem,
     validate_subject_id,
 )
-from server.study.subject_id import SUBJECT_ID_RULE
+from server.study.subject_id import SUBJECT_ID_RULE, check_subject_id
 from server.study.sus import SUS_ITEMS, SUS_SCALE, SusError, validate_answers
 
 
@@ -144,10 +145,7 @@ _auth = [Depends(require_study_token)]
 
 
 def _check_subject(v: Any) -> str:
-    try:
-        return validate_subject_id(v)
-    except StudyStoreError as exc:
-        raise ValueError(str(exc)) from None
+    return check_subject_id(v)  # the one rule; its message verbatim in the 422
 
 
 Int32 = Annotated[int, Field(ge=0, le=INT32_MAX)]
@@ -448,19 +446,20 @@ def post_samples(session_id: SessionId, body: SampleBatch, recorder: RecorderDep
         msg = str(exc)
         code = 404 if "unknown session" in msg else 409 if "is stopped" in msg else 422
         raise HTTPException(code, msg) from None
-    if not recorder.wait_committed(tickets, timeout=10.0):
-        if recorder.last_committed_seq >= tickets.last:  # written, but some rows were refused (quarantined)
-            raise HTTPException(
-                422, f"the database refused some of these samples (quarantined, see GET {router.prefix}/quarantine): "
-                f"{recorder.last_error}"
-            )
+    if not recorder.wait_committed(tickets, timeout=10.0) and recorder.last_committed_seq < tickets.last:
         raise HTTPException(503, "the samples were not committed in time; re-send them (re-sending is safe)")
-    idx = [s.idx for s in body.samples]
+    # Rows the database refused were quarantined (never retried); the rest are committed: acknowledge exactly
+    # those and name the refused ones. The recorder queued the samples in idx order, one ticket each.
+    order = sorted(s.idx for s in body.samples)
+    refused = sorted({order[t - tickets.first] for t in recorder.refused_tickets(tickets)})
+    idx = [i for i in order if i not in set(refused)]
     return {
         "acknowledged": len(idx),
         "first_idx": min(idx) if idx else None,
         "last_idx": max(idx) if idx else None,
         "committed_seq": recorder.last_committed_seq,
+        "refused_idx": refused,
+        "refused_error": recorder.last_error if refused else None,
     }
 
 
@@ -560,6 +559,14 @@ def make_app(store: StudyStore, recorder: Any = None, cfg: Any = None, *, auth: 
     from fastapi.staticfiles import StaticFiles
 
     app = FastAPI(title="SafeAR study")
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's default echoes the input, which may be Infinity/NaN and then fails to encode (a 500):
+        # answer the problems only, as the console does.
+        problems = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+                    for e in exc.errors()]
+        return JSONResponse({"detail": problems}, status_code=422)
     if auth is False:
         app.dependency_overrides[require_study_token] = lambda: None
     elif auth is None:

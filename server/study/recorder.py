@@ -408,6 +408,14 @@ class StudyRecorder:
         with self._cond:
             return list(self._failed)
 
+    def refused_tickets(self, tickets: Tickets) -> list[int]:
+        """The tickets within ``tickets`` the database refused (quarantined)."""
+        with self._cond:
+            return sorted(
+                t for f in self._failed if f.first <= tickets.last and tickets.first <= f.last
+                for t in range(max(f.first, tickets.first), min(f.last, tickets.last) + 1)
+            )
+
     def is_acknowledged(self, tickets: Tickets | int) -> bool:
         if isinstance(tickets, int):
             tickets = Tickets(tickets, tickets)
@@ -473,6 +481,12 @@ class StudyRecorder:
         if last is not None:
             state.last_idx, state.last_t, state.segment = last["idx"], last["t_s"], last["segment"]
             state.next_idx = last["idx"] + 1
+            # A source switch committed after the last sample (the process died in between) still opens
+            # the next segment.
+            switch = self.store.last_event(session_id, "source")
+            detail = switch.get("detail") if switch else None
+            if isinstance(detail, dict) and isinstance(detail.get("segment"), int) and detail["segment"] > state.segment:
+                state.segment, state.segment_started = detail["segment"], True
         with self._cond:
             return self._sessions.setdefault(session_id, state)
 

@@ -530,6 +530,10 @@ class StudyStore:
                         f"no study database at {path.resolve()} (give the right --database-url; only "
                         "'safear serve', 'safear study serve' and 'safear study demo' create one)"
                     )
+                if not create and not _sqlite_has_study(path):  # checked read-only: the file stays as it is
+                    raise StudyStoreMissing(
+                        f"{path.resolve()} holds no SafeAR study (not a SQLite study database); nothing was changed"
+                    )
                 if create:
                     path.parent.mkdir(parents=True, exist_ok=True)
                 kwargs.update(connect_args={"check_same_thread": False, "timeout": 10.0})
@@ -857,6 +861,16 @@ class StudyStore:
     ) -> None:
         self.add_samples((), [event_row(session_id, kind, detail, t_s=t_s, wall_s=wall_s)])
 
+    def last_event(self, session_id: int, kind: str) -> dict[str, Any] | None:
+        """The session's newest event of ``kind`` (as in ``session_events``), or None."""
+        with self._session() as db:
+            e = db.scalars(
+                select(Event).where(Event.session_id == _sid(session_id), Event.kind == kind)
+                .order_by(Event.id.desc()).limit(1)
+            ).first()
+            return None if e is None else {"id": e.id, "t_s": e.t_s, "wall_s": e.wall_s, "kind": e.kind,
+                                           "detail": readable_detail(e.detail)}
+
     def session_events(self, session_id: int) -> list[dict[str, Any]]:
         """Events in logging order: ``{id, t_s (sample clock or None), wall_s, kind, detail}``."""
         with self._session() as db:
@@ -990,6 +1004,23 @@ def readable_detail(detail: Any) -> Any:
     except (RecursionError, ValueError, TypeError):
         prefix = ""
     return {"unreadable_detail": problem, "json_prefix": prefix}
+
+
+def _sqlite_has_study(path: Path) -> bool:
+    """True when ``path`` is a SQLite database with the study's ``alembic_version`` (opened read-only)."""
+    import sqlite3
+
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(16) != b"SQLite format 3\x00":
+                return False
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=10.0)
+        try:
+            return conn.execute("SELECT version_num FROM alembic_version").fetchone() is not None
+        finally:
+            conn.close()
+    except (OSError, sqlite3.Error):
+        return False
 
 
 def this_process() -> str:

@@ -30,8 +30,14 @@ def subject_id_problem(value: Any) -> str | None:
 def check_subject_id(value: Any) -> str:
     """``value`` if it is a valid subject ID; raises ``ValueError`` with ``subject_id_problem``'s message.
 
-    Usable as a pydantic ``AfterValidator`` / ``field_validator`` body (pydantic turns it into a 422)."""
+    Usable as a pydantic ``AfterValidator`` / ``field_validator`` body: the error is pydantic's
+    ``subject_id`` error whose message is exactly ``subject_id_problem``'s (no "Value error, " prefix), so a
+    422 reads the same on every route."""
     problem = subject_id_problem(value)
     if problem is not None:
-        raise ValueError(problem)
+        try:
+            from pydantic_core import PydanticCustomError
+        except ImportError:  # pragma: no cover - pydantic is a dependency of the server
+            raise ValueError(problem) from None
+        raise PydanticCustomError("subject_id", problem)
     return value

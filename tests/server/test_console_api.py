@@ -88,7 +88,8 @@ class TestControls:
         ({"subject_id": "S1", "modality": "vr", "round": 1}, 422, "modality: Input should be 'control' or 'ar'"),
         ({"subject_id": "S1", "modality": "ar", "round": "2"}, 422, "round: Input should be a valid integer"),
         ({"subject_id": "S1", "modality": "ar", "round": 0}, 422, "round: Input should be greater than or equal to 1"),
-        ({"subject_id": "../x", "modality": "ar", "round": 1}, 422, "subject_id: String should match pattern"),
+        ({"subject_id": "../x", "modality": "ar", "round": 1}, 422,
+         "subject_id: subject ID '../x' is not pseudonymous: use 1-32 letters"),  # the one rule (study/subject_id.py)
         ({"subject_id": "S1", "modality": "ar", "round": 1, "extra": 1}, 422, "extra: Extra inputs are not permitted"),
         ([1, 2], 422, "body: must be a JSON object"),
     ])

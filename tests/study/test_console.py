@@ -60,10 +60,11 @@ def test_console_session_lands_in_the_study_database(console):
     assert client.get(f"/api/study/sessions/{sid}/metrics").status_code == 200
 
 
-def test_non_pseudonymous_subject_is_409_not_503(console):
+def test_non_pseudonymous_subject_is_422_not_503(console):
+    # One rule (issue 15): the console refuses what the store would, at its boundary (422), with the same message.
     client, study, _ = console
     r = client.post("/api/session/start", json={"subject_id": "S.01", "modality": "ar", "round": 1})
-    assert r.status_code == 409 and "not pseudonymous" in r.json()["detail"]
+    assert r.status_code == 422 and "not pseudonymous" in r.json()["detail"]
     assert study.store.list_sessions() == []
 
 

@@ -127,3 +127,132 @@ def test_sigkill_loses_no_acknowledged_sample(store_url, tmp_path):
     assert not changed, summary
     # Stored rows are exactly the acknowledged ones plus, possibly, batches committed just before a kill.
     assert set(present) >= acked and len(present) - len(acked) <= BATCH * requests_cut
+
+
+POISON_M = 0.00123
+"""psm2_distance_m the database's trigger refuses: a row that passes every API check and still fails to insert."""
+
+
+def _poison_trigger(url: str) -> None:
+    from sqlalchemy import create_engine
+
+    from server.study.store import StudyStore
+
+    StudyStore(url).close()  # the schema first
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        if engine.dialect.name == "sqlite":
+            conn.exec_driver_sql(
+                f"CREATE TRIGGER poison BEFORE INSERT ON samples WHEN NEW.psm2_distance_m = {POISON_M} "
+                "BEGIN SELECT RAISE(ABORT, 'poisoned row'); END"
+            )
+        else:
+            conn.exec_driver_sql(
+                "CREATE OR REPLACE FUNCTION safear_poison() RETURNS trigger AS $$ BEGIN "
+                f"IF NEW.psm2_distance_m = {POISON_M} THEN RAISE EXCEPTION 'poisoned row' USING ERRCODE = '23514'; "
+                "END IF; RETURN NEW; END $$ LANGUAGE plpgsql"
+            )
+            conn.exec_driver_sql(
+                "CREATE TRIGGER poison BEFORE INSERT ON samples FOR EACH ROW EXECUTE FUNCTION safear_poison()"
+            )
+    engine.dispose()
+
+
+@pytest.mark.slow  # three server starts (about 10 s on an idle 2-core machine)
+def test_poison_source_switch_and_sigkill_in_one_session(store_url, tmp_path):
+    """Issue 16: a poisoned row, a source switch and SIGKILLs in ONE session lose 0 acknowledged rows, and the
+    report and every export still answer."""
+    from server.study.store import StudyStore
+
+    _poison_trigger(store_url)
+    rng = random.Random(16)
+    log = tmp_path / "server.log"
+    acked: set[int] = set()
+    refused: set[int] = set()
+    state = {"next": 0, "t0": 100.0, "segment_start": 0}
+
+    def batch(poison_at: int | None = None) -> list[dict]:
+        n = state["next"]
+        return [
+            {"idx": i, "t_s": state["t0"] + (i - state["segment_start"]) / 30.0, "psm1_distance_m": _distance(i),
+             "psm2_distance_m": POISON_M if i == poison_at else 0.02, "psm1_tip": [i * 1e-4, 0.0, 0.1]}
+            for i in range(n, n + BATCH)
+        ]  # fmt: skip
+
+    def post(client, sid, samples) -> bool:
+        try:
+            r = client.post(f"/api/study/sessions/{sid}/samples", json={"samples": samples})
+        except httpx.TransportError:
+            return False
+        assert r.status_code == 200, r.text
+        body = r.json()
+        acked.update(s["idx"] for s in samples if s["idx"] not in body["refused_idx"])
+        refused.update(body["refused_idx"])
+        assert body["acknowledged"] == len(samples) - len(body["refused_idx"])
+        state["next"] += len(samples)
+        return True
+
+    # Life 1: samples, one poisoned row, a source switch (its clock restarts at 0), then a SIGKILL.
+    proc, port = _start(store_url, log)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=15.0) as client:
+            sid = client.post("/api/study/sessions", json={"subject_id": "K02", "modality": "ar"}).json()["id"]
+            for k in range(3):
+                assert post(client, sid, batch(poison_at=state["next"] + 7 if k == 1 else None))
+            assert refused == {37}
+            health = client.get("/api/study/health").json()
+            assert health["quarantined_rows"] == 1 and health["recorder"]["errors"] >= 1
+            r = client.post(f"/api/study/sessions/{sid}/events", json={"kind": "source", "detail": {"spec": "sim"}})
+            assert r.status_code == 201
+            state["t0"], state["segment_start"] = 0.0, state["next"]
+            timer = threading.Timer(rng.uniform(0.1, 0.5), os.kill, (proc.pid, signal.SIGKILL))
+            timer.start()
+            while post(client, sid, batch()):
+                pass
+            timer.join()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    # Life 2: re-send from the first unacknowledged sample (same segment, same clock), SIGKILL again.
+    state["next"] = max(acked) + 1
+    proc, port = _start(store_url, log)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=15.0) as client:
+            timer = threading.Timer(rng.uniform(0.1, 0.5), os.kill, (proc.pid, signal.SIGKILL))
+            timer.start()
+            while post(client, sid, batch()):
+                pass
+            timer.join()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    # Life 3: the session is still open (a remote client's), stops, and every reader answers.
+    proc, port = _start(store_url, log)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as client:
+            info = client.get(f"/api/study/sessions/{sid}").json()
+            assert info["open"] is True
+            assert client.post(f"/api/study/sessions/{sid}/stop").status_code == 200
+            m = client.get(f"/api/study/sessions/{sid}/metrics").json()
+            assert m["n_segments"] == 2 and m["n_clock_steps"] == 0
+            for path in ("/api/study/report", "/api/study/report.md", f"/api/study/export/sessions/{sid}",
+                         "/api/study/export/study"):
+                assert client.get(path).status_code == 200, path
+            assert len(client.get("/api/study/quarantine").json()) == 1
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+
+    with StudyStore(store_url) as store:
+        arr = store.session_arrays(sid)
+    present = set(arr.idx.tolist())
+    missing = sorted(acked - present)
+    print(f"\n[{'sqlite' if store_url.startswith('sqlite') else 'postgres'}] poison + switch + 2 SIGKILLs: "
+          f"{len(acked)} acknowledged, {len(present)} stored, {len(missing)} acknowledged-but-missing, "
+          f"{len(refused)} refused (quarantined)")
+    assert not missing and 37 not in present and len(acked) > 3 * BATCH
+    assert set(arr.segment[arr.idx >= 90].tolist()) == {1} and set(arr.segment[arr.idx < 90].tolist()) == {0}
