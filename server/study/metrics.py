@@ -311,6 +311,8 @@ class SessionMetricsAccumulator:
 
     ``update`` takes the same arrays as ``session_metrics`` for the next chunk; ``aggregate`` returns the
     metrics of everything seen so far (equal to ``session_metrics`` on the concatenation); ``reset`` clears.
+    It covers ONE timeline segment and takes the distances as displayed (NaN where the gauge showed NO DATA,
+    e.g. ``np.where(shown, d, nan)``); ``session_metrics`` does both itself.
     """
 
     def __init__(self, *, risk_m: float = 0.03, collision_threshold_m: float = 0.005, collision_min_s: float = 1.0):

@@ -546,28 +546,23 @@ class StudyStore:
         if self.is_sqlite:
             event.listen(self.engine, "connect", _sqlite_pragmas)
         self._sessionmaker = sessionmaker(self.engine, expire_on_commit=False)
-        if not create:
-            try:
+        try:
+            if not create:
                 with self.engine.connect():
                     pass
-            except OperationalError as exc:  # server down, wrong password, unreadable file, ...
-                self.engine.dispose()
-                reason = str(getattr(exc, "orig", exc) or exc).strip().splitlines()
-                raise StudyStoreError(
-                    f"cannot open the study database {self!r}: {reason[0] if reason else type(exc).__name__}"
-                ) from None
-            if current_revision(self.engine) is None:
-                self.engine.dispose()
-                raise StudyStoreMissing(f"{self!r} holds no SafeAR study (no schema revision); nothing was created")
-        if migrate and current_revision(self.engine) != HEAD_REVISION:
-            try:
+                if current_revision(self.engine) is None:
+                    self.engine.dispose()
+                    raise StudyStoreMissing(
+                        f"{self!r} holds no SafeAR study (no schema revision); nothing was created"
+                    )
+            if migrate and current_revision(self.engine) != HEAD_REVISION:
                 run_migrations(self.engine)
-            except OperationalError as exc:  # server down, wrong password, unreadable file, ...
-                self.engine.dispose()
-                reason = str(getattr(exc, "orig", exc) or exc).strip().splitlines()
-                raise StudyStoreError(
-                    f"cannot open the study database {self!r}: {reason[0] if reason else type(exc).__name__}"
-                ) from None
+        except OperationalError as exc:  # server down, wrong password, unreadable file, ...
+            self.engine.dispose()
+            reason = str(getattr(exc, "orig", exc) or exc).strip().splitlines()
+            raise StudyStoreError(
+                f"cannot open the study database {self!r}: {reason[0] if reason else type(exc).__name__}"
+            ) from None
 
     def __repr__(self) -> str:
         return f"StudyStore({make_url(self.url).render_as_string(hide_password=True)!r})"

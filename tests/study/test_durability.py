@@ -158,6 +158,22 @@ def _poison_trigger(url: str) -> None:
     engine.dispose()
 
 
+def _post_until_killed(proc: subprocess.Popen, rng: random.Random, post_one) -> None:
+    """SIGKILL ``proc`` at a random moment while ``post_one()`` posts batches (it returns False once cut)."""
+    timer = threading.Timer(rng.uniform(0.1, 0.5), os.kill, (proc.pid, signal.SIGKILL))
+    timer.start()
+    while post_one():
+        pass
+    timer.join()
+
+
+def _reap(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+
+
 @pytest.mark.slow  # three server starts (about 10 s on an idle 2-core machine)
 def test_poison_source_switch_and_sigkill_in_one_session(store_url, tmp_path):
     """Issue 16: a poisoned row, a source switch and SIGKILLs in ONE session lose 0 acknowledged rows, and the
@@ -205,31 +221,17 @@ def test_poison_source_switch_and_sigkill_in_one_session(store_url, tmp_path):
             r = client.post(f"/api/study/sessions/{sid}/events", json={"kind": "source", "detail": {"spec": "sim"}})
             assert r.status_code == 201
             state["t0"], state["segment_start"] = 0.0, state["next"]
-            timer = threading.Timer(rng.uniform(0.1, 0.5), os.kill, (proc.pid, signal.SIGKILL))
-            timer.start()
-            while post(client, sid, batch()):
-                pass
-            timer.join()
+            _post_until_killed(proc, rng, lambda: post(client, sid, batch()))
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL
+        _reap(proc)
     # Life 2: re-send from the first unacknowledged sample (same segment, same clock), SIGKILL again.
     state["next"] = max(acked) + 1
     proc, port = _start(store_url, log)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=15.0) as client:
-            timer = threading.Timer(rng.uniform(0.1, 0.5), os.kill, (proc.pid, signal.SIGKILL))
-            timer.start()
-            while post(client, sid, batch()):
-                pass
-            timer.join()
+            _post_until_killed(proc, rng, lambda: post(client, sid, batch()))
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL
+        _reap(proc)
     # Life 3: the session is still open (a remote client's), stops, and every reader answers.
     proc, port = _start(store_url, log)
     try:
@@ -244,8 +246,7 @@ def test_poison_source_switch_and_sigkill_in_one_session(store_url, tmp_path):
                 assert client.get(path).status_code == 200, path
             assert len(client.get("/api/study/quarantine").json()) == 1
     finally:
-        proc.kill()
-        proc.wait(timeout=30)
+        _reap(proc)
 
     with StudyStore(store_url) as store:
         arr = store.session_arrays(sid)
