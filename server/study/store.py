@@ -612,8 +612,8 @@ class StudyStore:
         """Insert a session (and its subject if new) and commit; returns the session ID.
 
         ``config_snapshot`` is stored with every secret redacted (``pipeline.config.redact_secrets``), whoever
-        made it. ``owner``: ``this_process()`` for a session this process records, ``"remote"`` for one a
-        remote client records (``close_orphans`` only closes the first kind)."""
+        made it. ``owner``: the process that records the session (default ``this_process()``), or ``"remote"``
+        for one a remote client records (``close_orphans`` never closes those)."""
         validate_subject_id(subject_id)
         validate_modality(modality)
         round = check_int("round", round)
@@ -631,7 +631,7 @@ class StudyStore:
                 ended_at_s=None,
                 source=str(source)[:200],
                 config_snapshot=snapshot,
-                owner=None if owner is None else str(owner)[:120],
+                owner=this_process() if owner is None else str(owner)[:120],
             )
             db.add(row)
             db.flush()

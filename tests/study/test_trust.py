@@ -467,3 +467,31 @@ def test_oversized_integers_and_infinity_are_422_with_a_message(client, sqlite_s
         assert r.status_code == 422 and needle in r.text, (path, r.status_code, r.text[:300])
     assert client.get("/api/study/sessions").status_code == 200  # the server is still fine
     assert sqlite_store.sample_count(sid) == 0
+
+
+def test_migration_0002_puts_old_events_on_the_sample_clock_and_closes_old_orphans(tmp_path):
+    from sqlalchemy import create_engine, text
+
+    from server.study.store import HEAD_REVISION, current_revision, run_migrations
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    engine = create_engine(url)
+    run_migrations(engine, "0001")  # a store written by the previous SafeAR: events.t_s on the wall clock
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO subjects VALUES ('S01', 1000.0)"))
+        conn.execute(text("INSERT INTO sessions (id, subject_id, modality, round, started_at_s, ended_at_s, source,"
+                          " config_snapshot) VALUES (1, 'S01', 'ar', 1, 1000.0, NULL, 'sim', '{}')"))
+        for k in range(10):
+            conn.execute(text("INSERT INTO samples (session_id, idx, t_s, wall_s, status) VALUES (1, :k, :t, :w, 0)"),
+                         {"k": k, "t": 5.0 + k, "w": 1000.0 + k})
+        conn.execute(text("INSERT INTO events (session_id, t_s, kind) VALUES (1, 999.5, 'start'), (1, 1003.2, 'pause')"))
+    engine.dispose()
+    with StudyStore(url, create=False) as store:  # a reader migrates an existing store in place
+        assert current_revision(store.engine) == HEAD_REVISION
+        events = store.session_events(1)
+        assert [(e["kind"], e["t_s"], e["wall_s"]) for e in events] == [("start", None, 999.5), ("pause", 8.0, 1003.2)]
+        assert store.session_arrays(1).segment.tolist() == [0] * 10
+        rec = StudyRecorder(store, close_orphans=True)  # the old console died: its session has no owner
+        rec.close()
+        info = store.get_session(1)
+        assert rec.interrupted_sessions == [1] and info.end_reason == "interrupted" and info.ended_at_s == 1009.0
