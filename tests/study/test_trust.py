@@ -436,6 +436,11 @@ def test_orphaned_sessions_are_closed_as_interrupted(sqlite_store):
     last = sqlite_store.session_events(orphan)[-1]
     assert last["kind"] == "interrupted" and last["t_s"] == pytest.approx(29 / 30) and last["detail"]["last_idx"] == 29
     assert all(sqlite_store.get_session(s).open for s in (alive, remote, elsewhere))
+    from server.study.report import analyse_study
+
+    results = analyse_study(sqlite_store)
+    assert all(not r.sessions for r in results.subjects)  # the interrupted one is not analysed, but listed
+    assert any("interrupted" in e and str(orphan) in e for e in results.excluded)
 
 
 # --------------------------------------------------------------------- issue 16.11: oversized numbers
