@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from pipeline.distance.capsule import DistanceConfig
 from pipeline.geometry.camera_calibration import CameraCalibrationConfig
@@ -27,6 +27,11 @@ from pipeline.sources.ros_common import RosConfig
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "config.toml"
 
+SECRET = {"secret": True}
+"""Field marker (``Field(..., json_schema_extra=SECRET)``) of a config value that may carry a credential
+(tokens, database URLs with passwords). ``config_snapshot`` / ``redact_secrets`` hide every marked field."""
+REDACTED = "<redacted>"
+
 
 class ServerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -38,13 +43,13 @@ class ServerConfig(BaseModel):
     jpeg_quality: int = 80
     stale_ms: float = 200.0
     """The page shows NO DATA when the newest frame is older than this."""
-    token: str = ""
+    token: str = Field("", json_schema_extra={"secret": True})
     """Operator token (every action); generated at start when empty and host is exposed (docs/console.md,
     "Access model")."""
-    viewer_token: str = ""
+    viewer_token: str = Field("", json_schema_extra={"secret": True})
     """Viewer token (pages, video, telemetry, 3D scene; no study data, no actions); exposed bind only;
     generated at start when empty and host is exposed."""
-    coordinator_token: str = ""
+    coordinator_token: str = Field("", json_schema_extra={"secret": True})
     """Study coordinator token (what a viewer sees, plus study data, SUS and remote logging); generated at
     start when empty and host is exposed."""
     session_ttl_s: float = 43200.0
@@ -71,7 +76,8 @@ class ServerConfig(BaseModel):
 
 class StudyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    database_url: str = "sqlite:///safear_study.db"
+    database_url: str = Field("sqlite:///safear_study.db", json_schema_extra={"secret": True})
+    """SQLAlchemy URL of the study store (a PostgreSQL URL carries its password: secret)."""
     collision_threshold_m: float = 0.005
     collision_min_s: float = 1.0
     risk_m: float = 0.03
@@ -170,3 +176,84 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         )
         where = f" in {path}" if path else ""
         raise ConfigError(f"invalid configuration{where}: {problems}") from exc
+
+
+# ---------------------------------------------------------------------------------------- secrets
+
+
+def secret_paths(model: type[BaseModel] | None = None) -> frozenset[tuple[str, ...]]:
+    """The key paths (e.g. ``("study", "database_url")``) of every field marked ``SECRET``, recursively."""
+    model = SafeARConfig if model is None else model
+    out: set[tuple[str, ...]] = set()
+    for name, info in model.model_fields.items():
+        extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+        if extra.get("secret"):
+            out.add((name,))
+        sub = info.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            out.update((name, *p) for p in secret_paths(sub))
+    return frozenset(out)
+
+
+SECRET_KEY_WORDS = ("token", "password", "secret", "passwd", "api_key", "private_key")
+"""A key whose name holds one of these words carries a credential wherever it sits (a remote client's
+snapshot need not have SafeARConfig's shape)."""
+
+
+def redact_secrets(snapshot: Any, model: type[BaseModel] | None = None) -> Any:
+    """A copy of JSON-like data with every secret redacted: the one rule for config snapshots, whoever made
+    them (the console, the demo, a remote client), and for what the server emits.
+
+    A value is secret when its key is a ``SECRET``-marked field of ``model`` (default ``SafeARConfig``) or
+    names a credential (``SECRET_KEY_WORDS``). A secret that is a URL keeps everything but its password
+    (``postgresql://u:<redacted>@host/db``: which database a session used stays known; a URL without a
+    password is no secret); any other secret becomes ``REDACTED``. The password of a URL is redacted wherever
+    the URL sits. Empty values stay empty."""
+    marked = {path[-1] for path in secret_paths(model)}
+
+    def is_secret(key: Any) -> bool:
+        return isinstance(key, str) and (key in marked or any(w in key.lower() for w in SECRET_KEY_WORDS))
+
+    def scrub(node: Any, depth: int) -> Any:
+        if depth > 64:  # bounded: stored snapshots are depth-checked at the API, old ones may not be
+            return REDACTED
+        if isinstance(node, dict):
+            out = {}
+            for key, value in node.items():
+                if is_secret(key) and value not in (None, ""):
+                    out[key] = redact_url(value) if _is_url(value) else REDACTED
+                else:
+                    out[key] = scrub(value, depth + 1)
+            return out
+        if isinstance(node, (list, tuple)):
+            return [scrub(v, depth + 1) for v in node]
+        if _is_url(node):
+            return redact_url(node)
+        return node
+
+    return scrub(snapshot, 0)
+
+
+def _is_url(value: Any) -> bool:
+    return isinstance(value, str) and "://" in value
+
+
+def redact_url(url: str) -> str:
+    """``scheme://user:PASSWORD@host/...`` -> ``scheme://user:<redacted>@host/...`` (other strings unchanged)."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        password = parts.password
+    except ValueError:
+        return url
+    if password is None:
+        return url
+    userinfo, _, hostpart = parts.netloc.rpartition("@")
+    user = userinfo.split(":", 1)[0]
+    return parts._replace(netloc=f"{user}:{REDACTED}@{hostpart}").geturl()
+
+
+def config_snapshot(cfg: BaseModel) -> dict[str, Any]:
+    """``cfg`` as JSON-ready data with every secret redacted: what a study session stores as its config."""
+    return redact_secrets(cfg.model_dump(mode="json"), type(cfg))

@@ -29,7 +29,7 @@ from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Request, W
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
@@ -37,9 +37,10 @@ from pipeline.config import SafeARConfig
 from server import build_web
 from server import limits
 from server.access import AccessMiddleware, login_router
-from server.auth import AuthPolicy, make_policy, redact_secrets, require_token
+from server.auth import AuthPolicy, make_policy, require_token
 from server.engine import STREAMS, FramePacket, LoopStopped, PerceptionLoop, pack_frame
 from server.sessions import SessionError, SessionSink
+from server.study.subject_id import SUBJECT_ID_RULE, check_subject_id
 
 log = logging.getLogger("safear.app")
 
@@ -57,9 +58,9 @@ class _Strict(BaseModel):
 
 
 class SessionStart(_Strict):
-    subject_id: Annotated[
-        str, StringConstraints(strip_whitespace=True, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-    ] = Field(description="Pseudonymous subject ID: letters, digits, '_', '.', '-'")
+    subject_id: Annotated[str, StringConstraints(strip_whitespace=True), AfterValidator(check_subject_id)] = Field(
+        description=f"Pseudonymous subject ID: {SUBJECT_ID_RULE}"
+    )
     modality: Literal["control", "ar"]
     round: Annotated[int, Field(ge=1, le=1000, strict=True)]
 
@@ -90,9 +91,11 @@ def _dumps(obj: Any) -> str:
 
 
 def _config_snapshot(cfg: SafeARConfig) -> dict:
-    """The configuration a session records, every secret redacted by one rule (``server.auth.redact_secrets``:
-    tokens, passwords, the password in ``study.database_url``)."""
-    return redact_secrets(cfg.model_dump(mode="json"))
+    """The configuration a session records, every secret redacted by the one rule
+    (``pipeline.config.redact_secrets``: tokens, passwords, the password in ``study.database_url``)."""
+    from pipeline.config import config_snapshot
+
+    return config_snapshot(cfg)
 
 
 def _engine_brief(loop: PerceptionLoop) -> dict[str, Any]:

@@ -280,40 +280,8 @@ def require_token(request: Request) -> None:
     policy.check(request)
 
 
-SECRET_FIELD_WORDS = ("token", "password", "secret", "passwd", "api_key", "private_key")
-REDACTED = "<redacted>"
-
-
-def redact_secrets(obj):
-    """A copy of a JSON-like structure with every secret replaced by ``"<redacted>"``: one rule for all of
-    them: a non-empty value under a key naming a secret (``SECRET_FIELD_WORDS``), and the password of any URL
-    (``postgresql://user:PASSWORD@host/db``), wherever it sits."""
-    if isinstance(obj, dict):
-        out = {}
-        for k, v in obj.items():
-            if isinstance(k, str) and any(w in k.lower() for w in SECRET_FIELD_WORDS) and v not in ("", None):
-                out[k] = REDACTED
-            else:
-                out[k] = redact_secrets(v)
-        return out
-    if isinstance(obj, (list, tuple)):
-        return [redact_secrets(v) for v in obj]
-    if isinstance(obj, str) and "://" in obj and "@" in obj:
-        return redact_url(obj)
-    return obj
-
-
-def redact_url(url: str) -> str:
-    """``scheme://user:PASSWORD@host/...`` -> ``scheme://user:<redacted>@host/...`` (other strings unchanged)."""
-    try:
-        parts = urlsplit(url)
-    except ValueError:
-        return url
-    if parts.password is None:
-        return url
-    userinfo, _, hostpart = parts.netloc.rpartition("@")
-    user = userinfo.split(":", 1)[0]
-    return parts._replace(netloc=f"{user}:{REDACTED}@{hostpart}").geturl()
+# One redaction rule for the whole product lives with the config that defines the secrets.
+from pipeline.config import REDACTED, redact_secrets, redact_url  # noqa: E402,F401
 
 
 def _hostname(host_header: str) -> str:
