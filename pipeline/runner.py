@@ -44,16 +44,66 @@ from pipeline.registration.preop import PreopError, PreopModel
 from pipeline.registration.registration import Registrar
 from pipeline.rendering.overlay import OverlayRenderer
 from pipeline.types import (
+    UNCALIBRATED,
     FrameResult,
     InstrumentDistance,
     PsmKinematics,
     RegistrationState,
     Status,
     StereoFrame,
+    uncalibrated_arms,
 )
 
 _INPUT_MISSING = Status.STALE | Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT
 """Flags under which the overlay shows NO DATA: its inputs are old or absent."""
+
+CALIBRATION_PARTS: tuple[tuple[str, str, Status], ...] = (
+    ("hand_eye", "T_lcam_ecm", Status.HAND_EYE_UNCALIBRATED),
+    ("hand_hand", "T_psm2_psm1", Status.HAND_HAND_UNCALIBRATED),
+)
+"""(``measured_at`` key, ``StereoCalibration`` field, flag) of each part a calibration may lack."""
+
+_SIMULATOR_TRUTH = "simulator truth"
+"""``StereoCalibration.source`` of the simulator's own calibration (``pipeline/sim/camera.py``)."""
+
+
+def calibration_gaps(calibration: StereoCalibration, *, given: Iterable[str] = ()) -> Status:
+    """The ``*_UNCALIBRATED`` flags of the parts ``calibration`` does not really carry.
+
+    Readers fill an absent hand-eye / hand-hand transform with the identity (a calibration file without the
+    field, ``safear calibrate camera`` alone, camera_info, which has neither), so the identity is what "not
+    calibrated" looks like. A part counts as calibrated when any of these holds:
+
+    - it was given explicitly (``given``: the ``StereoCalibration`` field names of ``--hand-eye`` /
+      ``--hand-hand`` override files; an override is taken as meant, even the identity);
+    - the calibration says when it was measured (``measured_at["hand_eye" | "hand_hand"]``);
+    - the calibration is the simulator's truth (``source`` "simulator truth");
+    - its transform is not the identity (a file carrying a deliberate transform).
+    """
+    given = set(given)
+    truth = str(getattr(calibration, "source", "") or "").startswith(_SIMULATOR_TRUTH)
+    measured = dict(getattr(calibration, "measured_at", None) or {})
+    gaps = Status.OK
+    for part, name, flag in CALIBRATION_PARTS:
+        T = np.asarray(getattr(calibration, name), dtype=np.float64)
+        if name in given or truth or measured.get(part) or not np.array_equal(T, np.eye(4)):
+            continue
+        gaps |= flag
+    return gaps
+
+
+def calibration_warnings(gaps: Status, *, refuse: bool) -> list[str]:
+    """What a missing calibration part means, one sentence per part (logged at start, shown to the user)."""
+    shown = "shown as NO DATA ([distance] uncalibrated = \"refuse\")" if refuse else "labelled UNCALIBRATED"
+    out = []
+    if gaps & Status.HAND_EYE_UNCALIBRATED:
+        out.append("no hand-eye calibration (T_lcam_ecm): identity in use, both instruments' distances are "
+                   f"{shown}; give --hand-eye FILE or a calibration file that carries it")
+    if gaps & Status.HAND_HAND_UNCALIBRATED:
+        out.append("no hand-hand calibration (T_psm2_psm1): PSM1 used as reported, its distance is "
+                   f"{shown}; give --hand-hand FILE or a calibration file that carries it")
+    return out
+
 
 STAGES = ("preprocess", "disparity", "segmentation", "reconstruction", "registration", "distance", "rendering")
 
@@ -122,9 +172,13 @@ class Pipeline:
         render: bool = True,
         concurrent: bool = True,
         preop_error: str | None = None,
+        uncalibrated: Status | None = None,
     ) -> None:
         self.cfg = cfg
         self.calibration = calibration
+        self.uncalibrated = Status(calibration_gaps(calibration) if uncalibrated is None else uncalibrated & UNCALIBRATED)
+        """The ``*_UNCALIBRATED`` flags set on every frame (``calibration_gaps``; ``build_pipeline`` also counts
+        the override files as given)."""
         self.preop = preop
         self.render = render
         self.rectifier = Rectifier.from_config(calibration, cfg.camera)
@@ -266,7 +320,7 @@ class Pipeline:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-worker")
             self._pool_pid = os.getpid()
         t_start = time.perf_counter()
-        per = Perceived(frame=frame, timer=_StageTimer())
+        per = Perceived(frame=frame, timer=_StageTimer(), status=self.uncalibrated)
         timer, guarded = per.timer, per.guarded
         if frame.stale:
             per.status |= Status.STALE
@@ -342,13 +396,15 @@ class Pipeline:
             per.status |= Status.PSM1_KINEMATICS_MISSING
         if not _kinematics_ok(frame.psm2):
             per.status |= Status.PSM2_KINEMATICS_MISSING
+        # A distance resting on a missing calibration part: computed and labelled, or refused (NO DATA).
+        refused = uncalibrated_arms(self.uncalibrated) if self.cfg.distance.uncalibrated == "refuse" else {}
         if images_ok:
             # Each arm's call is timed by ``guarded`` and the two add up to the stage's ms (an enclosing timer
             # here would count the stage twice).
-            if not (per.status & Status.PSM1_KINEMATICS_MISSING):
+            if not (per.status & Status.PSM1_KINEMATICS_MISSING) and not refused.get("psm1"):
                 psm1 = guarded("distance", lambda: self._distance(
                     *correct_psm1(self.calibration.T_psm2_psm1, frame.psm1), per.cloud, reg)) or psm1
-            if not (per.status & Status.PSM2_KINEMATICS_MISSING):
+            if not (per.status & Status.PSM2_KINEMATICS_MISSING) and not refused.get("psm2"):
                 kin = frame.psm2
                 psm2 = guarded("distance", lambda: self._distance(kin.tip_ecm, kin.rcm_ecm, per.cloud, reg)) or psm2
 
@@ -383,6 +439,7 @@ class Pipeline:
         return FrameResult(
             seq=frame.seq,
             stamp_s=frame.stamp_s,
+            stamp_ns=frame.stamp_ns,
             processed_wall_s=time.time(),
             status=per.status,
             psm1=psm1,
@@ -417,19 +474,31 @@ def build_pipeline(
     render: bool = True,
     matrix_overrides: dict[str, Any] | None = None,
     concurrent: bool = True,
+    strict_preop: bool = False,
 ) -> Pipeline:
     """A pipeline for a source: its calibration (or the configured file; hand-eye / hand-hand overrides applied)
     and its pre-op model (or the configured one). ``concurrent``: see the module docstring.
 
-    A configured pre-op mesh that cannot be read does not stop the loop: the pipeline runs without a model
-    (every frame flagged PREOP_MISSING with the loader's message, the overlay showing NO PRE-OP MODEL, the gauges
-    the cloud distance) and a warning is logged."""
+    A calibration part that is missing (``calibration_gaps``: no hand-eye / hand-hand from the source, the
+    calibration file or an override file) flags every frame ``*_UNCALIBRATED`` and is logged as a warning.
+
+    A configured pre-op mesh that cannot be read raises ``PreopError`` with ``strict_preop`` (the command line:
+    a file the user named must be usable). Otherwise it does not stop the loop: the pipeline runs without a
+    model (every frame flagged PREOP_MISSING with the loader's message, the overlay showing NO PRE-OP MODEL, the
+    gauges the cloud distance) and a warning is logged."""
     from pipeline.sources import resolve_calibration, resolve_preop
 
+    log = logging.getLogger(__name__)
     calibration = resolve_calibration(cfg, source, matrix_overrides)
+    gaps = calibration_gaps(calibration, given=(matrix_overrides or {}).keys())
+    for text in calibration_warnings(gaps, refuse=cfg.distance.uncalibrated == "refuse"):
+        log.warning("%s", text)
     try:
         preop, preop_error = resolve_preop(cfg, source), None
     except PreopError as exc:
+        if strict_preop:
+            raise
         preop, preop_error = None, str(exc)
-        logging.getLogger(__name__).warning("running without a pre-op model: %s", exc)
-    return Pipeline(cfg, calibration, preop, render=render, concurrent=concurrent, preop_error=preop_error)
+        log.warning("running without a pre-op model: %s", exc)
+    return Pipeline(cfg, calibration, preop, render=render, concurrent=concurrent, preop_error=preop_error,
+                    uncalibrated=gaps)

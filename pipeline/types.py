@@ -34,9 +34,34 @@ class Status(enum.IntFlag):
     """Inputs were older than the staleness threshold (left/right pairing or kinematics too far in time)."""
     STAGE_ERROR = enum.auto()
     """A stage raised; its outputs are unknown for this frame (details in ``FrameResult.messages``)."""
+    HAND_EYE_UNCALIBRATED = enum.auto()
+    """No hand-eye calibration (``T_lcam_ecm``) was given: identity is in use, so the reconstructed vessel and
+    both instruments are in frames that need not agree; both distances are uncalibrated (labelled, or NO DATA
+    with ``[distance] uncalibrated = "refuse"``)."""
+    HAND_HAND_UNCALIBRATED = enum.auto()
+    """No hand-hand calibration (``T_psm2_psm1``) was given: PSM1 is used as reported, so its distance (the
+    right gauge) is uncalibrated (labelled, or NO DATA under "refuse")."""
 
     def names(self) -> list[str]:
         return [f.name for f in Status if f and f in self and f.name]
+
+
+UNCALIBRATED = Status.HAND_EYE_UNCALIBRATED | Status.HAND_HAND_UNCALIBRATED
+"""The calibration flags: set on every frame of a pipeline whose calibration lacks that part."""
+
+
+def uncalibrated_arms(status: Status) -> dict[str, bool]:
+    """Which instruments' distances rest on a missing calibration part: ``{"psm1": bool, "psm2": bool}``
+    (hand-eye affects both, hand-hand only PSM1, whose reports it corrects)."""
+    eye = bool(status & Status.HAND_EYE_UNCALIBRATED)
+    return {"psm1": eye or bool(status & Status.HAND_HAND_UNCALIBRATED), "psm2": eye}
+
+
+def stamp_ns_of(stamp_s: float) -> int:
+    """Integer nanoseconds of a float stamp (for sources whose clock is a float: the simulator, old datasets).
+    Sources that read integer stamps (ROS headers, recorder sidecars) pass those on instead: an epoch stamp
+    in float64 seconds is only exact to ~240 ns."""
+    return int(round(float(stamp_s) * 1e9))
 
 
 @dataclass(frozen=True)
@@ -89,7 +114,7 @@ class StereoFrame:
 
     seq: int
     stamp_s: float
-    """Capture time, s (source clock)."""
+    """Capture time, s (source clock); for arithmetic. The exact stamp is ``stamp_ns``."""
     left: np.ndarray | None
     """(H, W, 3) uint8 BGR, native resolution, unrectified; None if missing."""
     right: np.ndarray | None
@@ -98,6 +123,12 @@ class StereoFrame:
     truth: FrameTruth | None = None
     stale: bool = False
     """Set by a source when the pair or kinematics are too far apart in time to trust."""
+    stamp_ns: int | None = None
+    """Capture time, int ns (source clock), exactly as the source recorded it (a ROS header stamp); sources
+    with integer stamps set it, otherwise it is ``stamp_s`` rounded to ns."""
+
+    def __post_init__(self) -> None:
+        self.stamp_ns = stamp_ns_of(self.stamp_s) if self.stamp_ns is None else int(self.stamp_ns)
 
 
 @dataclass
@@ -162,6 +193,12 @@ class FrameResult:
     """(h, w) float32, rect_lcam z in m; NaN invalid."""
     messages: list[str] = field(default_factory=list)
     truth: FrameTruth | None = None
+    stamp_ns: int | None = None
+    """Capture time of the input, int ns: the source's ``StereoFrame.stamp_ns`` unchanged (``stamp_s`` rounded
+    to ns when not given)."""
+
+    def __post_init__(self) -> None:
+        self.stamp_ns = stamp_ns_of(self.stamp_s) if self.stamp_ns is None else int(self.stamp_ns)
 
     @property
     def min_distance_m(self) -> float:

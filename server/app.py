@@ -571,6 +571,17 @@ def _frame_text(packet: FramePacket, loop: PerceptionLoop) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- serve
+def _await_startup_source(loop: PerceptionLoop, spec: str) -> None:
+    """Wait until the startup source is open; raise ``SourceError`` (``safear: ...``, exit 2) when it cannot be,
+    so that ``safear serve`` never serves an idle console for a source the user named."""
+    from pipeline.sources import SourceError
+
+    fut = loop.initial_open
+    exc = fut.exception() if fut is not None else None
+    if exc is not None:
+        raise SourceError(f"cannot open the startup source {spec!r}: {exc}") from exc
+
+
 def serve(
     cfg: SafeARConfig,
     *,
@@ -599,7 +610,9 @@ def serve(
     build = build_web.ensure_built()
     policy = make_policy(cfg, host)
     viser_server = viser.ViserServer(host="127.0.0.1", port=cfg.server.viser_port, label="SafeAR", verbose=False)
-    pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides) if matrix_overrides else None
+    # A pre-op model named on the command line / in the config must load: a source whose pipeline cannot be
+    # built with it fails to open (the startup source ends the command, a switch keeps the current source).
+    pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides, strict_preop=True)
     loop = PerceptionLoop(cfg, source, pipeline_factory=pipeline_factory)
     igtl = attach_igtl(loop, cfg)  # None unless [igtl] enabled
     try:
@@ -607,6 +620,8 @@ def serve(
         loop.add_context_listener(scene.set_context)
         loop.add_observer(scene.observe, name="scene3d")
         app = create_app(cfg, loop, sink=sink, routers=routers, auth=policy, viser_port=viser_server.get_port())
+        loop.start()
+        _await_startup_source(loop, source)
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         print(f"SafeAR console   http://{shown}:{port}/   (surgeon view: http://{shown}:{port}/surgeon)")
         print(f"  source {source!r}; pages {build.assets_url}; 3D scene on 127.0.0.1:{viser_server.get_port()} via /viser/")
@@ -616,7 +631,6 @@ def serve(
             how = "generated for this run" if policy.generated else "from [server] token"
             print(f"  state-changing actions need a bearer token ({how}): {policy.token}")
             print(f"  open http://{shown}:{port}/?token={policy.token} to use it from the page")
-        loop.start()
         uvicorn.run(
             app, host=host, port=port, log_level="warning", ws_per_message_deflate=False,
             timeout_graceful_shutdown=3,

@@ -21,15 +21,60 @@ from pathlib import Path
 from typing import Any
 
 
+class UsageError(ValueError):
+    """A command-line value that cannot be used (``safear: <message>``, exit status 2)."""
+
+
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults")
+    p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults (default: none)")
 
 
 def _add_source_overrides(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--calibration", type=Path, default=None, help="calibration file (docs/calibration.md)")
-    p.add_argument("--preop", type=Path, default=None, help="pre-operative vessel model (STL/OBJ/PLY/GLB)")
-    p.add_argument("--hand-eye", type=Path, default=None, help="JSON 4x4 T_lcam_ecm, metres (overrides calibration)")
-    p.add_argument("--hand-hand", type=Path, default=None, help="JSON 4x4 T_psm2_psm1, metres (overrides calibration)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="calibration file (docs/calibration.md; default: [camera] calibration, else the source's own)")
+    p.add_argument("--preop", type=Path, default=None,
+                   help="pre-operative vessel model (STL/OBJ/PLY/GLB; default: [registration] preop_mesh, else the "
+                        "source's own)")
+    p.add_argument("--hand-eye", type=Path, default=None,
+                   help="JSON 4x4 T_lcam_ecm, metres (overrides calibration; default: none - without one from the "
+                        "calibration the distances are labelled UNCALIBRATED)")
+    p.add_argument("--hand-hand", type=Path, default=None,
+                   help="JSON 4x4 T_psm2_psm1, metres (overrides calibration; default: none - without one from the "
+                        "calibration PSM1's distance is labelled UNCALIBRATED)")
+
+
+def _frames_arg(value: str) -> int:
+    """``--frames``: parsed leniently here; ``_check_frames`` refuses what is not a positive count."""
+    try:
+        return int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of frames, got {value!r}") from None
+
+
+def _check_frames(frames: int | None) -> None:
+    if frames is not None and frames < 1:
+        raise UsageError(f"--frames must be a positive number of frames, got {frames} "
+                         "(leave it out to replay a recording whole)")
+
+
+def _check_inputs(cfg: Any) -> None:
+    """Fail before any work on input files named by the user that cannot be opened: the calibration file
+    (read and validated here), the pre-op model (its content is checked when the pipeline loads it)."""
+    from pipeline.geometry.calibration import StereoCalibration
+    from pipeline.registration.preop import PreopError
+
+    if cfg.camera.calibration:
+        StereoCalibration.load(cfg.camera.calibration)  # CalibrationError names the file and the problem
+    mesh = cfg.registration.preop_mesh
+    if mesh:
+        p = Path(mesh)
+        if not p.is_file():
+            raise PreopError(f"pre-op model {p} does not exist" if not p.exists() else f"pre-op model {p} is not a file")
+        try:
+            with p.open("rb"):
+                pass
+        except OSError as exc:
+            raise PreopError(f"pre-op model {p} cannot be read: {exc.strerror or exc}") from exc
 
 
 def _load_cfg(args: argparse.Namespace, overrides: dict[str, Any] | None = None):
@@ -54,6 +99,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from server.app import serve
 
     cfg = _load_cfg(args)
+    _check_inputs(cfg)
+    overrides = _matrix_overrides(args) or None
     # Study (issue 4): sessions started on the console are recorded in [study] database_url, and the
     # coordinator (/study.html) and SUS (/sus.html) pages get their API (/api/study/*).
     from server.study.api import attach_to_console
@@ -61,28 +108,36 @@ def cmd_serve(args: argparse.Namespace) -> int:
     study = attach_to_console(cfg)
     try:
         serve(cfg, source=args.source, host=args.host, port=args.port,
-              matrix_overrides=_matrix_overrides(args) or None, sink=study.recorder, routers=[study.router])
+              matrix_overrides=overrides, sink=study.recorder, routers=[study.router])
     finally:
         study.close()
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from server.run import run_headless
+    from server.run import SIM_DEFAULT_FRAMES, run_headless
 
+    _check_frames(args.frames)
     cfg = _load_cfg(args)
+    _check_inputs(cfg)
+    overrides = _matrix_overrides(args)
+    frames, reason = args.frames, "--frames"
+    if frames is None and args.source.partition(":")[0] == "sim":
+        frames, reason = SIM_DEFAULT_FRAMES, "the simulator's default; --frames N for another length"
     summary = run_headless(
-        cfg, source=args.source, frames=args.frames, out_dir=args.out, realtime=args.realtime,
-        scale=args.scale, matrix_overrides=_matrix_overrides(args), progress=not args.quiet, video=not args.no_video,
+        cfg, source=args.source, frames=frames, out_dir=args.out, realtime=args.realtime,
+        scale=args.scale, matrix_overrides=overrides, progress=not args.quiet, video=not args.no_video,
+        limit_reason=reason,
     )
     if args.json:
         print(json.dumps(summary, indent=2))
-    return 0
+    return 130 if summary.get("interrupted") else 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from server.bench import run_bench, format_bench
 
+    _check_frames(args.frames)
     cfg = _load_cfg(args)
     report = run_bench(cfg, frames=args.frames, scale=args.scale, progress=not args.json)
     print(json.dumps(report, indent=2) if args.json else format_bench(report))
@@ -109,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="start the live console (perception loop + web server)")
     _add_config(p)
-    p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
+    p.add_argument("--source", default="sim",
+                   help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT (default: sim); one that "
+                        "cannot be opened ends the command")
     p.add_argument("--host", default=None, help="bind address (default from config: 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default from config: 8000)")
     _add_source_overrides(p)
@@ -118,22 +175,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the pipeline headless and write videos, frames.parquet and summary.json")
     _add_config(p)
     _add_source_overrides(p)
-    p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
-    p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--scale", type=float, default=None, help="simulator render scale of the native size")
-    p.add_argument("--realtime", action="store_true", help="replay at recorded speed")
+    p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT "
+                                                    "(default: sim)")
+    p.add_argument("--frames", type=_frames_arg, default=None, metavar="N",
+                   help="process at most N frames, N >= 1 (default: a recording or data set whole, a live source "
+                        "until Ctrl-C, the simulator 300); a limit is printed")
+    p.add_argument("--out", type=Path, required=True, help="output folder (required; created)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="simulator render scale of the native size (default: 1, the native 1920x1080)")
+    p.add_argument("--realtime", action="store_true", help="replay at recorded speed (default: as fast as it runs)")
     p.add_argument("--no-video", action="store_true",
-                   help="evaluation replay: no AR rendering, no overlay videos (frames.parquet and summary only)")
-    p.add_argument("--json", action="store_true", help="print summary.json")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+                   help="evaluation replay: no AR rendering, no overlay videos (frames.parquet and summary only; "
+                        "default: write the videos)")
+    p.add_argument("--json", action="store_true", help="print summary.json (default: off)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary table (default: off)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("bench", help="throughput at 640x360: SafeAR default vs paper-faithful configuration")
     _add_config(p)
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--scale", type=float, default=None, help="simulator render scale of the native size")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--frames", type=_frames_arg, default=60, metavar="N",
+                   help="simulated frames timed per pipeline, N >= 1 (default: 60)")
+    p.add_argument("--scale", type=float, default=None,
+                   help="simulator render scale of the native size (default: 1, the native 1920x1080)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON (default: a table)")
     p.set_defaults(func=cmd_bench)
 
     sim = sub.add_parser("sim", help="simulator data sets").add_subparsers(dest="sim_command", required=True)
@@ -181,16 +245,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from pipeline.config import ConfigError
-
+    from pipeline.geometry.calibration import CalibrationError
     from pipeline.registration.preop import PreopError
     from pipeline.sources import SourceError
+    from pipeline.sources.dataset import DatasetError
     from pipeline.sources.overrides import OverrideError
     from pipeline.sources.ros_common import RosSourceError
 
+    # Every input the user named that cannot be used ends the command with one line and status 2, before
+    # any output: never a traceback, never an exit 0 over a degraded run.
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, SourceError, RosSourceError, OverrideError, PreopError) as exc:
-        print(f"safear: {exc}", file=sys.stderr)
+    except (ConfigError, SourceError, RosSourceError, OverrideError, PreopError, CalibrationError, DatasetError,
+            UsageError) as exc:
+        print(f"safear: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from pipeline.config import SafeARConfig
-from pipeline.types import FrameResult, InstrumentDistance, Status, StereoFrame
+from pipeline.types import UNCALIBRATED, FrameResult, InstrumentDistance, Status, StereoFrame, uncalibrated_arms
 from server.sessions import SessionManager
 
 log = logging.getLogger("safear.engine")
@@ -128,6 +128,9 @@ def frame_json(result: FrameResult) -> dict[str, Any]:
     status = Status(result.status)
     psm1 = instrument_json(result.psm1, status, Status.PSM1_KINEMATICS_MISSING)
     psm2 = instrument_json(result.psm2, status, Status.PSM2_KINEMATICS_MISSING)
+    # A distance resting on a missing calibration part: the gauge labels it UNCALIBRATED.
+    for name, flag in uncalibrated_arms(status).items():
+        (psm1 if name == "psm1" else psm2)["uncalibrated"] = flag
     known = [d["distance_mm"] for d in (psm1, psm2) if d["distance_mm"] is not None]
     reg = result.registration
     return {
@@ -156,9 +159,11 @@ CALIBRATION_ERRORS: tuple[tuple[str, str], ...] = (
 the part each one belongs to (docs/calibration.md)."""
 
 
-def calibration_json(calibration: Any, *, file: str | None = None) -> dict[str, Any] | None:
+def calibration_json(calibration: Any, *, file: str | None = None,
+                     uncalibrated: Status = Status.OK) -> dict[str, Any] | None:
     """The errors of the calibration in use, for the page: ``{source, file, errors, measured_at, baseline_mm,
-    image_size}``. Each of ``e_cam_px``, ``e_hand_hand_mm``, ``e_hand_eye_px`` is always present, ``null``
+    image_size, missing}``. ``missing`` lists the parts the pipeline runs without ("hand_eye", "hand_hand":
+    from ``uncalibrated``, the pipeline's ``*_UNCALIBRATED`` flags; identity in use). Each of ``e_cam_px``, ``e_hand_hand_mm``, ``e_hand_eye_px`` is always present, ``null``
     when not measured (e.g. simulator truth); so is the ``measured_at`` stamp of its part (camera, hand_hand,
     hand_eye). Other finite error entries of the file are passed through. None without a calibration."""
     if calibration is None:
@@ -190,6 +195,8 @@ def calibration_json(calibration: Any, *, file: str | None = None) -> dict[str, 
         "measured_at": measured_at,
         "baseline_mm": baseline_mm,
         "image_size": [int(size[0]), int(size[1])] if size is not None else None,
+        "missing": [part for part, flag in (("hand_eye", Status.HAND_EYE_UNCALIBRATED),
+                                            ("hand_hand", Status.HAND_HAND_UNCALIBRATED)) if uncalibrated & flag],
     }
 
 
@@ -625,6 +632,7 @@ class PerceptionLoop:
         self._dropped_before = 0
         self.latest: FramePacket | None = None
         self._thread: threading.Thread | None = None
+        self.initial_open: concurrent.futures.Future | None = None
         self.started_wall_s = time.time()
 
     # ------------------------------------------------------------------ lifecycle
@@ -634,7 +642,9 @@ class PerceptionLoop:
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="safear-perception", daemon=True)
         self._thread.start()
-        self._open(self._initial_spec)
+        self.initial_open = self._open(self._initial_spec)
+        """Resolves to the startup spec once it is open, or raises why it could not be (``safear serve`` waits
+        on it and exits rather than serve an idle console)."""
         return self
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -675,7 +685,8 @@ class PerceptionLoop:
         ctx = self._context
         if ctx is None:
             return None
-        return calibration_json(ctx.calibration, file=self.cfg.camera.calibration or None)
+        gaps = Status(getattr(ctx.pipeline, "uncalibrated", Status.OK) or Status.OK) & UNCALIBRATED
+        return calibration_json(ctx.calibration, file=self.cfg.camera.calibration or None, uncalibrated=gaps)
 
     # ------------------------------------------------------------------ control (any thread)
     def pause(self) -> bool:

@@ -8,6 +8,7 @@ holds the accuracy figures the spine's acceptance asks for.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,7 +25,12 @@ from pipeline.evaluation.accuracy import DistanceErrorMetric, registration_error
 from pipeline.evaluation.metrics import depth_metrics, segmentation_metrics
 from pipeline.runner import STAGES, Pipeline, build_pipeline
 from pipeline.sources import open_source_process
-from pipeline.types import FrameResult
+from pipeline.types import FrameResult, Status
+
+
+SIM_DEFAULT_FRAMES = 300
+"""``safear run --source sim`` without ``--frames``: the simulator can render far more than a run needs (10 s at
+30 fps is one pass of the task's approach-and-retreat); recordings replay whole by default."""
 
 
 def _vec(v: np.ndarray | None) -> list[float]:
@@ -36,7 +42,7 @@ def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | No
     row: dict[str, Any] = {
         "seq": result.seq,
         "stamp_s": result.stamp_s,
-        "stamp_ns": int(round(result.stamp_s * 1e9)),
+        "stamp_ns": int(result.stamp_ns),  # exact: the source's integer stamp, never through float seconds
         "status": "|".join(result.status.names()) or "OK",
         "status_code": int(result.status),
         "registration_mode": result.registration.mode,
@@ -206,21 +212,33 @@ def run_headless(
     matrix_overrides: dict[str, Any] | None = None,
     progress: bool = True,
     video: bool = True,
+    limit_reason: str = "--frames",
 ) -> dict[str, Any]:
-    """Run the pipeline over ``frames`` frames of ``source``; write the outputs; return the summary.
+    """Run the pipeline over ``frames`` frames of ``source`` (None: every frame the source holds; a live source
+    runs until Ctrl-C, which ends the run and still writes the outputs); write the outputs; return the summary.
+
+    A limit is reported (stderr, and ``frames_limit`` / ``source_frames`` in the summary) so that a replay cut
+    short is never mistaken for the whole recording. Unusable inputs raise before any frame: the configured
+    pre-op model must load (``PreopError``), the source must open, the calibration must read.
 
     ``video=False`` (``--no-video``, an evaluation replay): no AR rendering and no overlay videos - every
     distance, pose and status in frames.parquet is the same, the rendering stage (two eyes) and the encoding
     are saved (about 11 CPU-ms per frame at 640x360)."""
+    if frames is not None and (isinstance(frames, bool) or int(frames) != frames or frames < 1):
+        raise ValueError(f"frames must be a positive number of frames (or None for all), got {frames!r}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     # Offline, the source reads frame n + 1 in its own process while the pipeline works on frame n.
     src = open_source_process(source, cfg, prefetch=not realtime, realtime=realtime, frames=frames, scale=scale)
     try:
-        pipe = build_pipeline(cfg, src, matrix_overrides=matrix_overrides, render=video)
+        pipe = build_pipeline(cfg, src, matrix_overrides=matrix_overrides, render=video, strict_preop=True)
     except BaseException:
         _close(src)
         raise
+    out.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be usable
+    source_frames = getattr(src, "num_frames", None)
+    if frames is not None:
+        held = f"of the source's {source_frames}" if source_frames is not None else "of a live source"
+        print(f"safear run: frame limit {frames} ({held}; {limit_reason})", file=sys.stderr)
     preop_points = pipe.preop.vertices if pipe.preop is not None else None
     w, h = pipe.rectified.size
     fps = float(getattr(src, "fps", 30.0) or 30.0)
@@ -228,7 +246,7 @@ def run_headless(
     writers = ([cv2.VideoWriter(str(out / f"overlay_{eye}.mp4"), fourcc, fps, (w, h)) for eye in ("left", "right")]
                if video else [])
     rows: list[dict[str, Any]] = []
-    total = frames if frames is not None else getattr(src, "num_frames", None)
+    total = min(frames, source_frames) if frames is not None and source_frames is not None else (frames or source_frames)
     igtl = _start_igtl(cfg, pipe)
     t0 = time.perf_counter()
     # Stages 1-4 of frame n + 1 run beside stages 5-7 of frame n (Pipeline.stream); the source reads ahead
@@ -240,12 +258,15 @@ def run_headless(
         for writer, img in zip(writers, (left, right)):
             writer.write(img if img is not None else blank)
 
+    interrupted = False
     try:
         for result in tqdm(pipe.stream(limited), total=total, disable=not progress, desc="safear run", unit="frame"):
             if igtl is not None:
                 igtl.publish(result)  # non-blocking: a slow or absent Slicer never slows the run
             write(result.overlay_left, result.overlay_right)
             rows.append(frame_row(result, pipe, preop_points))
+    except KeyboardInterrupt:  # how a live run ends: the frames so far are written
+        interrupted = True
     finally:
         pipe.close()
         _close(src)
@@ -257,6 +278,11 @@ def run_headless(
     pd.DataFrame(rows).to_parquet(out / "frames.parquet", index=False)
     summary = summarize(rows, wall, risk_m=cfg.overlay.risk_m)
     summary["source"] = source
+    summary["frames_limit"] = frames
+    summary["source_frames"] = source_frames
+    summary["interrupted"] = interrupted
+    summary["uncalibrated"] = [p for p, flag in (("hand_eye", Status.HAND_EYE_UNCALIBRATED),
+                                                 ("hand_hand", Status.HAND_HAND_UNCALIBRATED)) if pipe.uncalibrated & flag]
     summary["calibration"] = pipe.calibration.source
     summary["video"] = video
     replay = _replay_truth(source, rows, cfg.overlay.risk_m)

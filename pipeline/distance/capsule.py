@@ -41,6 +41,9 @@ class DistanceConfig(BaseModel):
     """Exact capsule distance, or the paper's sampled cylinder + k-NN (baseline for ``safear bench``)."""
     cylinder_samples_axial: int = 200
     cylinder_samples_radial: int = 24
+    uncalibrated: Literal["label", "refuse"] = "label"
+    """Without a hand-eye (or, for PSM1, hand-hand) calibration: "label" shows the distance marked
+    UNCALIBRATED (gauges, page, status flag), "refuse" shows NO DATA instead (the distance is not computed)."""
 
 
 @dataclass(frozen=True)

@@ -23,9 +23,12 @@ from pipeline.geometry.calibration import RectifiedStereo
 from pipeline.geometry.transforms import transform_points
 from pipeline.registration.preop import PreopModel
 from pipeline.rendering.gauges import GaugePainter, distance_colour
-from pipeline.types import InstrumentDistance, Status
+from pipeline.types import InstrumentDistance, Status, uncalibrated_arms
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
+UNCALIBRATED_BGR = (0, 140, 255)
+"""Colour of the UNCALIBRATED tag under a gauge whose distance rests on a missing calibration part."""
+UNCALIBRATED_TEXT = "UNCALIBRATED"
 
 
 class OverlayConfig(BaseModel):
@@ -233,6 +236,28 @@ class OverlayRenderer:
     def gauge_painter(self, side: str) -> GaugePainter:
         return self._gauge_left if side == "left" else self._gauge_right
 
+    def uncalibrated_rect(self, side: str) -> tuple[int, int, int, int]:
+        """(x, y, w, h) px of the UNCALIBRATED tag drawn right under the gauge panel of ``side``."""
+        x, y, w, h = self.gauge_rect(side)
+        return x, y + h, w, max(10, int(round(0.16 * h)))
+
+    def _draw_uncalibrated(self, image: np.ndarray, side: str) -> None:
+        """The tag under a gauge whose distance rests on a missing calibration part: an orange strip with
+        UNCALIBRATED in dark letters (the gauge above still shows its value, or NO DATA when refused)."""
+        x, y, w, h = self.uncalibrated_rect(side)
+        H, W = image.shape[:2]
+        if y + h > H or x + w > W:
+            return
+        cv2.rectangle(image, (x, y), (x + w - 1, y + h - 1), UNCALIBRATED_BGR, -1)
+        fs = 0.8 * h / 22.0
+        th = max(1, int(round(h / 14.0)))
+        (tw, tht), _ = cv2.getTextSize(UNCALIBRATED_TEXT, _FONT, fs, th)
+        scale = min(1.0, (w - 6) / max(tw, 1))
+        fs *= scale
+        (tw, tht), _ = cv2.getTextSize(UNCALIBRATED_TEXT, _FONT, fs, th)
+        cv2.putText(image, UNCALIBRATED_TEXT, (x + (w - tw) // 2, y + (h + tht) // 2), _FONT, fs, (20, 20, 20), th,
+                    cv2.LINE_AA)
+
     # ------------------------------------------------------------------ model
     def T_rect_preop(self, T_ecm_preop: np.ndarray, eye: str = "left") -> np.ndarray:
         """(4, 4) preop -> rectified camera of ``eye`` ("left" or "right")."""
@@ -326,7 +351,8 @@ class OverlayRenderer:
             T_ecm_preop: (4, 4) registered model pose, None when unknown.
             psm1, psm2: the instruments' distances (PSM2 = left gauge, PSM1 = right gauge).
             stale: the frame's inputs are too old (also read from ``Status.STALE`` in ``status``).
-            status: the frame's flags; ``TRACKING_LOST`` hides the model.
+            status: the frame's flags; ``TRACKING_LOST`` hides the model; ``HAND_EYE_UNCALIBRATED`` tags both
+                gauges UNCALIBRATED, ``HAND_HAND_UNCALIBRATED`` PSM1's (the right one).
             executor: when given, the right eye is drawn on it while the calling thread draws the left (the
                 rasteriser is numpy, which releases the GIL inside its array operations).
         Returns:
@@ -337,6 +363,7 @@ class OverlayRenderer:
         right = _copy_image(rect_right, (h, w))
         stale = bool(stale or (Status.STALE in status))
         lost = Status.TRACKING_LOST in status
+        uncalibrated = uncalibrated_arms(status)
         pose_ok = T_ecm_preop is not None and np.all(np.isfinite(T_ecm_preop)) and not lost
         banner = None
         if self.model is None:
@@ -357,6 +384,8 @@ class OverlayRenderer:
                     x, y, _, _ = self.gauge_rect(side)
                     value = d.distance_m if d is not None else float("nan")
                     self.gauge_painter(side).draw(img, (x, y), value, no_data=stale)
+                    if uncalibrated["psm2" if side == "left" else "psm1"]:
+                        self._draw_uncalibrated(img, side)
             if banner is not None:
                 self._banner(img, banner, y_frac=0.08, colour=(0, 200, 255), big=False)
             if stale:

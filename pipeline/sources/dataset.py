@@ -161,7 +161,17 @@ class DatasetSource:
         return StereoFrame(
             seq=seq, stamp_s=stamp, left=self._image("left", seq), right=self._image("right", seq),
             psm1=self._psm(kin, "psm1"), psm2=self._psm(kin, "psm2"), truth=self._frame_truth(seq),
+            stamp_ns=self._stamp_ns(kin),
         )
+
+    @staticmethod
+    def _stamp_ns(kin: dict[str, Any] | None) -> int | None:
+        """The row's integer ``stamp_ns`` when the table has one (exact); None: derived from ``stamp_s``."""
+        value = None if kin is None else kin.get("stamp_ns")
+        try:
+            return None if value is None or isinstance(value, float) and not np.isfinite(value) else int(value)
+        except (TypeError, ValueError):
+            return None
 
     def __len__(self) -> int:
         return self.num_frames

@@ -49,20 +49,39 @@ from pipeline.types import StereoFrame
 log = logging.getLogger(__name__)
 
 
-def sidecar_stamps_s(data: dict[str, Any], *, where: str = "sidecar") -> np.ndarray:
-    """Acquisition times (s since the epoch) of a sidecar's frames, latency removed.
+def sidecar_stamps_ns(data: dict[str, Any], *, where: str = "sidecar") -> np.ndarray:
+    """Acquisition times (int64 ns since the epoch) of a sidecar's frames, latency removed.
+
+    Integer stamps (``cpu_ns``/``cpu_ts``, ``timestamps_ns``) stay integers end to end; stamps written in ms or
+    s (floats) are rounded to the nearest ns.
 
     Raises:
-        RosSourceError: no timestamps the recorder writes (``frames[].cpu_ns``/``cpu_ts``, ``timestamps*``).
+        RosSourceError: no timestamps the recorder writes (``frames[].cpu_ns``/``cpu_ts``, ``timestamps*``),
+            or values that are not finite numbers.
     """
+    def ints(values: list[Any], per_ns: float | None) -> np.ndarray:
+        """Values in ns (``per_ns`` None, kept exact when integral) or in a float unit of ``per_ns`` ns."""
+        try:
+            if per_ns is None and all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+                return np.asarray(values, np.int64)
+            f = np.asarray(values, np.float64) * (1.0 if per_ns is None else per_ns)
+        except (TypeError, ValueError) as exc:
+            raise RosSourceError(f"{where}: timestamps are not numbers: {exc}") from exc
+        if not np.all(np.isfinite(f)):
+            raise RosSourceError(f"{where}: timestamps hold NaN or infinity")
+        return np.round(f).astype(np.int64)
+
     if isinstance(data.get("timestamps_ns"), list):
-        t = np.asarray(data["timestamps_ns"], np.float64) * 1e-9
+        t = ints(data["timestamps_ns"], None)
     elif isinstance(data.get("timestamps_ms"), list):
-        t = np.asarray(data["timestamps_ms"], np.float64) * 1e-3
+        t = ints(data["timestamps_ms"], 1e6)
     elif isinstance(data.get("timestamps"), list):
-        t = np.asarray(data["timestamps"], np.float64)
-        if t.size and np.nanmedian(t) > 1e15:  # written in ns under the old name
-            t = t * 1e-9
+        raw = data["timestamps"]
+        try:
+            big = bool(raw) and float(np.nanmedian(np.asarray(raw, np.float64))) > 1e15
+        except (TypeError, ValueError) as exc:
+            raise RosSourceError(f"{where}: timestamps are not numbers: {exc}") from exc
+        t = ints(raw, None) if big else ints(raw, 1e9)  # written in ns under the old name, else s
     elif isinstance(data.get("frames"), list):
         values = []
         for i, f in enumerate(data["frames"]):
@@ -70,16 +89,22 @@ def sidecar_stamps_s(data: dict[str, Any], *, where: str = "sidecar") -> np.ndar
             if v is None:
                 raise RosSourceError(f"{where}: frame {i} has no cpu_ns / cpu_ts timestamp")
             values.append(v)
-        t = np.asarray(values, np.float64) * 1e-9
+        t = ints(values, None)
     else:
         raise RosSourceError(f"{where}: no frame timestamps (frames[].cpu_ns, timestamps_ns, timestamps_ms, timestamps)")
-    if "estimated_latency_ms" in data:
-        t = t - float(data["estimated_latency_ms"]) * 1e-3
-    elif "estimated_latency" in data:
-        t = t - float(data["estimated_latency"])
-    if not np.all(np.isfinite(t)):
-        raise RosSourceError(f"{where}: timestamps hold NaN or infinity")
+    try:
+        if "estimated_latency_ms" in data:
+            t = t - int(round(float(data["estimated_latency_ms"]) * 1e6))
+        elif "estimated_latency" in data:
+            t = t - int(round(float(data["estimated_latency"]) * 1e9))
+    except (TypeError, ValueError) as exc:
+        raise RosSourceError(f"{where}: estimated latency is not a number: {exc}") from exc
     return t
+
+
+def sidecar_stamps_s(data: dict[str, Any], *, where: str = "sidecar") -> np.ndarray:
+    """``sidecar_stamps_ns`` in float64 seconds (for pairing and interpolation; not exact to the ns)."""
+    return sidecar_stamps_ns(data, where=where) * 1e-9
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -106,7 +131,8 @@ class _Stream:
             candidates.append(sidecar.parent / sidecar.name[: -len("_timestamps.json")])
         self.video = next((c for c in candidates if c.is_file() and c.suffix == ".mp4"), None)
         self.side_by_side = str(data.get("side_by_side", "undefined"))
-        self.stamps_s = sidecar_stamps_s(data, where=str(sidecar))
+        self.stamps_ns = sidecar_stamps_ns(data, where=str(sidecar))
+        self.stamps_s = self.stamps_ns * 1e-9
 
 
 class DvrkRecordSource:
@@ -320,8 +346,11 @@ class DvrkRecordSource:
                 pair: PairedImages
                 left, right = eye(pair.left, "left"), eye(pair.right, "right")
                 psm1, psm2, kin_stale = self.tracks.sample(pair.stamp_s)
+                # The exact stamp of the eye the pair is stamped by (the left; the right when it is missing).
+                stamp_ns = int(self._left.stamps_ns[pair.left] if pair.left is not None
+                               else (self._left if self._sbs else self._right).stamps_ns[pair.right])
                 frame = StereoFrame(seq=seq, stamp_s=pair.stamp_s, left=left, right=right, psm1=psm1, psm2=psm2,
-                                    stale=kin_stale or not pair.complete)
+                                    stale=kin_stale or not pair.complete, stamp_ns=stamp_ns)
                 if self.realtime:
                     if not clock:
                         clock.extend((time.monotonic(), pair.stamp_s))

@@ -296,7 +296,9 @@ class RosbagSource:
             self.stats[key] = self.stats.get(key, 0) + n
 
     def _messages(self, reader: Any) -> Iterator[tuple[tuple, float, float, Any]]:
-        """(role, header stamp s, log time s, message) in log-time order; read errors end the stream."""
+        """(role, header stamp s, log time s, (msgtype, message, header stamp ns)) in log-time order; read
+        errors end the stream. The integer stamp travels with the message: float seconds of an epoch stamp are
+        only exact to ~240 ns, and the frame's ``stamp_ns`` must be the header's."""
         conns = self._conns(reader, "image", "pose")
         try:
             for conn, log_ns, raw in reader.messages(connections=conns):
@@ -310,7 +312,7 @@ class RosbagSource:
                 if stamp_ns == 0:
                     self._count("unstamped_messages")
                     stamp_ns = log_ns
-                yield role, stamp_ns * 1e-9, log_ns * 1e-9, (conn.msgtype, msg)
+                yield role, stamp_ns * 1e-9, log_ns * 1e-9, (conn.msgtype, msg, int(stamp_ns))
         except Exception as exc:  # noqa: BLE001 - rosbags, sqlite/apsw, mcap, zstd errors of a damaged file
             self.error = f"read error: {type(exc).__name__}: {exc}"
             log.warning("rosbag: %s: %s; the replay ends here", self.path, self.error)
@@ -318,7 +320,7 @@ class RosbagSource:
     def _decode(self, payload: Any, side: str) -> np.ndarray | None:
         if payload is None:
             return None
-        msgtype, msg = payload
+        msgtype, msg = payload[0], payload[1]
         try:
             img = decode_image(msgtype, msg)
         except Exception as exc:  # noqa: BLE001 - RosSourceError, cv2.error, or a malformed message
@@ -346,7 +348,7 @@ class RosbagSource:
         # Both eyes decode in parallel, up to DECODE_AHEAD frames ahead of the consumer (cv2.imdecode releases
         # the GIL), so decoding overlaps reading the bag and the pipeline's work on the previous frame.
         pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="rosbag-decode")
-        pending: deque[tuple[int, float, Any, Any, bool, Future, Future]] = deque()
+        pending: deque[tuple[int, float, int, Any, Any, bool, Future, Future]] = deque()
         seq = 0
         clock: list[float] = []  # (wall, stamp) of the first frame, for --realtime
 
@@ -363,7 +365,10 @@ class RosbagSource:
                     self._count("unpaired_images")
                 if kin_stale:
                     self._count("stale_kinematics")
-                pending.append((seq, pair.stamp_s, psm1, psm2, kin_stale or not pair.complete,
+                # The frame's exact stamp: the left image's header (the right one's when the left is missing),
+                # as the pairer's float stamp_s is.
+                stamp_ns = (pair.left if pair.left is not None else pair.right)[2]
+                pending.append((seq, pair.stamp_s, stamp_ns, psm1, psm2, kin_stale or not pair.complete,
                                 pool.submit(self._decode, pair.left, "left"),
                                 pool.submit(self._decode, pair.right, "right")))
                 seq += 1
@@ -372,9 +377,9 @@ class RosbagSource:
 
         def drain(keep: int) -> Iterator[StereoFrame]:
             while len(pending) > keep:
-                n, stamp, psm1, psm2, stale, left, right = pending.popleft()
+                n, stamp, stamp_ns, psm1, psm2, stale, left, right = pending.popleft()
                 frame = StereoFrame(seq=n, stamp_s=stamp, left=left.result(), right=right.result(),
-                                    psm1=psm1, psm2=psm2, stale=stale)
+                                    psm1=psm1, psm2=psm2, stale=stale, stamp_ns=stamp_ns)
                 if self.realtime:
                     if not clock:
                         clock.extend((time.monotonic(), stamp))

@@ -245,15 +245,16 @@ class RosbridgeSource:
     # ------------------------------------------------------------------ callbacks (roslibpy's thread)
     def _on_image(self, side: str, msgtype: str, msg: dict) -> None:
         now = time.monotonic()
-        stamp_ns = header_stamp_ns(msg)
-        stamp = stamp_ns * 1e-9 if stamp_ns else time.time()
+        stamp_ns = header_stamp_ns(msg) or time.time_ns()  # an unstamped image: its arrival time
+        stamp = stamp_ns * 1e-9
         with self._cond:
             if side == "left":
                 if self._first_left is None:
                     self._first_left = (msgtype, msg)
                 self._arrivals.append(now)
             self._last_image_arrival = now
-            self._pairer.push(side, stamp, (msgtype, msg), now)  # type: ignore[arg-type]
+            # The integer stamp rides with the message: the frame's stamp_ns is the header's, exactly.
+            self._pairer.push(side, stamp, (msgtype, msg, stamp_ns), now)  # type: ignore[arg-type]
             for pair in self._pairer.pop_ready(now, early_pairs=True):
                 if len(self._ready) == self._ready.maxlen:
                     self._count("dropped_behind")
@@ -316,8 +317,9 @@ class RosbridgeSource:
             self._last_stamp = pair.stamp_s
         left, right = self._decode(pair.left), self._decode(pair.right)
         self._count("frames")
+        stamp_ns = (pair.left if pair.left is not None else pair.right)[2]
         frame = StereoFrame(seq=self._seq, stamp_s=pair.stamp_s, left=left, right=right, psm1=psm1, psm2=psm2,
-                            stale=kin_stale or not pair.complete)
+                            stale=kin_stale or not pair.complete, stamp_ns=stamp_ns)
         self._seq += 1
         return frame
 
@@ -337,7 +339,7 @@ class RosbridgeSource:
         if payload is None:
             return None
         try:
-            img = decode_image(*payload)
+            img = decode_image(payload[0], payload[1])
         except (RosSourceError, cv2.error, ValueError) as exc:
             self._count("corrupt_images")
             log.debug("rosbridge: image dropped: %s", exc)

@@ -33,7 +33,7 @@ export class Gauge {
       return;
     }
     root.innerHTML = `
-      <div class="gauge-head"><span class="gauge-label"></span><span class="gauge-value"></span></div>
+      <div class="gauge-head"><span class="gauge-label"></span><span class="gauge-uncal" title="no hand-eye / hand-hand calibration: identity in use">UNCALIBRATED</span><span class="gauge-value"></span></div>
       <div class="gauge-bar">
         <div class="gauge-fill"></div>
         <div class="gauge-risk" title="risk area"></div>
@@ -83,6 +83,7 @@ export class Gauge {
         <circle class="dial-hub" cx="${cx}" cy="${cy}" r="5"/>
         <g class="dial-cross"><line x1="30" y1="40" x2="170" y2="125"/><line x1="170" y1="40" x2="30" y2="125"/></g>
         <text class="gauge-value dial-value" x="${cx}" y="${cy + 30}" text-anchor="middle"></text>
+        <text class="dial-uncal" x="190" y="20" text-anchor="end">UNCALIBRATED</text>
       </svg>`;
     this.valueEl = this.root.querySelector(".dial-value");
     this.needleEl = this.root.querySelector(".dial-needle");
@@ -90,8 +91,12 @@ export class Gauge {
     this.dialCentre = [cx, cy];
   }
 
-  /** Show a distance (mm) or, for null, NO DATA with the reason as tooltip. */
-  show(mm, reason = null) {
+  /**
+   * Show a distance (mm) or, for null, NO DATA with the reason as tooltip. `uncalibrated`: the distance rests
+   * on a missing calibration part, so the gauge carries an UNCALIBRATED tag (with a value or with NO DATA).
+   */
+  show(mm, reason = null, uncalibrated = false) {
+    if (!!uncalibrated !== this.last.uncalibrated) this.root.classList.toggle("uncalibrated", !!uncalibrated);
     const known = mm !== null && mm !== undefined && Number.isFinite(mm);
     const state = known ? this.level(mm) : "nodata";
     const frac = known ? Math.max(0, Math.min(1, mm / this.scaleMm)) : 0;
@@ -108,7 +113,7 @@ export class Gauge {
         this.valueEl.textContent = known ? "" : "NO DATA";
       }
       if (title !== this.last.title) this.root.title = title;
-      this.last = { state: shown, title };
+      this.last = { state: shown, title, uncalibrated: !!uncalibrated };
       return;
     }
     // Touch the DOM only for what changed (this runs with every video frame).
@@ -125,7 +130,7 @@ export class Gauge {
     }
     if (text !== this.last.text) this.valueEl.textContent = text;
     if (title !== this.last.title) this.root.title = title;
-    this.last = { state, width, text, title };
+    this.last = { state, width, text, title, uncalibrated: !!uncalibrated };
   }
 
   level(mm) {

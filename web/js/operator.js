@@ -157,7 +157,7 @@ function safetyNow(now = Date.now()) {
   for (const k of ["psm1", "psm2"]) {
     const r = gaugeReading(telemetry.frame, telemetry.recvLocal, k, { staleMs, connected: telemetry.connected, nowMs: now });
     readings[k] = r;
-    key.push(r.mm === null ? (r.reason || "").split(" (")[0] : "ok");
+    key.push((r.mm === null ? (r.reason || "").split(" (")[0] : "ok") + (r.uncalibrated ? "~uncal" : ""));
   }
   for (const side of ["left", "right"]) {
     const age = video.ageMs(side, now);
@@ -171,7 +171,7 @@ let shownSafety = null;
 function safetyTick() {
   const s = safetyNow();
   for (const key of ["psm1", "psm2"]) {
-    gauges[key].show(s.readings[key].mm, s.readings[key].reason);
+    gauges[key].show(s.readings[key].mm, s.readings[key].reason, s.readings[key].uncalibrated);
     gaugeState[key] = s.readings[key];
   }
   for (const side of ["left", "right"]) {
@@ -208,8 +208,12 @@ function renderCalibration(cal) {
   const e = cal.errors || {};
   const m = cal.measured_at || {};
   put("c-cam", calibrationCell(e.e_cam_px, "px", m.camera), true);
-  put("c-hh", calibrationCell(e.e_hand_hand_mm, "mm", m.hand_hand), true);
-  put("c-he", calibrationCell(e.e_hand_eye_px, "px", m.hand_eye), true);
+  // A part the pipeline runs without (identity in use) says so: its distances are labelled UNCALIBRATED.
+  const missing = new Set(cal.missing || []);
+  const absent = '<span class="uncal-part">MISSING</span><small>identity in use: distances UNCALIBRATED</small>';
+  put("c-hh", missing.has("hand_hand") ? absent : calibrationCell(e.e_hand_hand_mm, "mm", m.hand_hand), true);
+  put("c-he", missing.has("hand_eye") ? absent : calibrationCell(e.e_hand_eye_px, "px", m.hand_eye), true);
+  $("card-calibration").classList.toggle("uncalibrated", missing.size > 0);
 }
 
 // ---------------------------------------------------------------------------------- panels (4 Hz)

@@ -13,8 +13,9 @@ export function frameAgeMs(captureMs, sendMs, recvLocalMs, nowMs = Date.now()) {
 }
 
 /**
- * The gauge reading for one instrument: {mm: number|null, reason: string|null}.
- * `frame` is the newest telemetry frame message, `recvLocalMs` when it arrived.
+ * The gauge reading for one instrument: {mm: number|null, reason: string|null, uncalibrated: boolean}.
+ * `frame` is the newest telemetry frame message, `recvLocalMs` when it arrived. `uncalibrated`: the frame says
+ * the distance rests on a missing calibration part (no hand-eye, or for PSM1 no hand-hand); the gauge labels it.
  */
 export function gaugeReading(frame, recvLocalMs, key, { staleMs, connected, nowMs = Date.now() }) {
   if (!connected) return { mm: null, reason: "disconnected" };
@@ -22,8 +23,9 @@ export function gaugeReading(frame, recvLocalMs, key, { staleMs, connected, nowM
   const age = frameAgeMs(frame.capture_ms, frame.send_ms, recvLocalMs, nowMs);
   if (!(age <= staleMs)) return { mm: null, reason: `stale (${Number.isFinite(age) ? Math.round(age) : "?"} ms)` };
   const inst = frame[key];
+  const uncalibrated = !!(inst && inst.uncalibrated);
   if (!inst || inst.distance_mm === null || inst.distance_mm === undefined || !Number.isFinite(inst.distance_mm)) {
-    return { mm: null, reason: "unknown" };
+    return { mm: null, reason: uncalibrated ? "uncalibrated" : "unknown", uncalibrated };
   }
-  return { mm: inst.distance_mm, reason: null };
+  return { mm: inst.distance_mm, reason: null, uncalibrated };
 }

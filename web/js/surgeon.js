@@ -91,7 +91,7 @@ function safetyNow(now = Date.now()) {
     r[k] = isControl
       ? { mm: null, reason: "control modality (gauges hidden)" }
       : gaugeReading(telemetry.frame, telemetry.recvLocal, k, { staleMs, connected: telemetry.connected, nowMs: now });
-    key.push(r[k].mm === null ? (r[k].reason || "").split(" (")[0] : "ok");
+    key.push((r[k].mm === null ? (r[k].reason || "").split(" (")[0] : "ok") + (r[k].uncalibrated ? "~uncal" : ""));
   }
   const sides = {};
   for (const side of activeSides()) {
@@ -111,7 +111,7 @@ function safetyTick() {
   if (control !== wasControl) footer(); // the mode line follows at once, not on its next 0.5 s refresh
   readings.psm1 = s.readings.psm1;
   readings.psm2 = s.readings.psm2;
-  for (const { key, g } of gauges) g.show(readings[key].mm, readings[key].reason);
+  for (const { key, g } of gauges) g.show(readings[key].mm, readings[key].reason, readings[key].uncalibrated);
   const figureFor = (side) => (stereo ? figures[side] : figures.left);
   for (const [side, st] of Object.entries(s.sides)) {
     const fig = figureFor(side);
