@@ -605,23 +605,28 @@ def serve(
     from server.igtl import attach_igtl
     from server.scene3d import Scene3D
 
+    # A pre-op model named on the command line / in the config must load: a source whose pipeline cannot be
+    # built with it fails to open (the startup source ends the command, a switch keeps the current source).
+    pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides, strict_preop=True)
+    loop = PerceptionLoop(cfg, source, pipeline_factory=pipeline_factory)
+    loop.start()
+    try:
+        _await_startup_source(loop, source)  # before anything is served or bound
+    except BaseException:
+        loop.stop()
+        raise
     host = host or cfg.server.host
     port = port or cfg.server.port
     build = build_web.ensure_built()
     policy = make_policy(cfg, host)
     viser_server = viser.ViserServer(host="127.0.0.1", port=cfg.server.viser_port, label="SafeAR", verbose=False)
-    # A pre-op model named on the command line / in the config must load: a source whose pipeline cannot be
-    # built with it fails to open (the startup source ends the command, a switch keeps the current source).
-    pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides, strict_preop=True)
-    loop = PerceptionLoop(cfg, source, pipeline_factory=pipeline_factory)
     igtl = attach_igtl(loop, cfg)  # None unless [igtl] enabled
     try:
+        # Listeners added now get the active source's context at once (add_context_listener).
         scene = Scene3D(viser_server, cfg)
         loop.add_context_listener(scene.set_context)
         loop.add_observer(scene.observe, name="scene3d")
         app = create_app(cfg, loop, sink=sink, routers=routers, auth=policy, viser_port=viser_server.get_port())
-        loop.start()
-        _await_startup_source(loop, source)
         shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
         print(f"SafeAR console   http://{shown}:{port}/   (surgeon view: http://{shown}:{port}/surgeon)")
         print(f"  source {source!r}; pages {build.assets_url}; 3D scene on 127.0.0.1:{viser_server.get_port()} via /viser/")

@@ -642,7 +642,7 @@ class PerceptionLoop:
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="safear-perception", daemon=True)
         self._thread.start()
-        self.initial_open = self._open(self._initial_spec)
+        self.initial_open = self._open(self._initial_spec, log_failure=False)
         """Resolves to the startup spec once it is open, or raises why it could not be (``safear serve`` waits
         on it and exits rather than serve an idle console)."""
         return self
@@ -737,14 +737,15 @@ class PerceptionLoop:
             return fut
         return self._open(spec)
 
-    def _open(self, spec: str) -> concurrent.futures.Future:
+    def _open(self, spec: str, *, log_failure: bool = True) -> concurrent.futures.Future:
         fut: concurrent.futures.Future = concurrent.futures.Future()
         with self._cv:
             self._opening[fut] = spec
-        threading.Thread(target=self._prepare, args=(spec, fut), name="safear-open-source", daemon=True).start()
+        threading.Thread(target=self._prepare, args=(spec, fut, log_failure), name="safear-open-source",
+                         daemon=True).start()
         return fut
 
-    def _prepare(self, spec: str, fut: concurrent.futures.Future) -> None:
+    def _prepare(self, spec: str, fut: concurrent.futures.Future, log_failure: bool = True) -> None:
         source = None
         try:
             source = self._source_factory(spec, self.cfg)
@@ -753,7 +754,9 @@ class PerceptionLoop:
             if source is not None:
                 _close_source(source)
             self._counters.switch_errors += 1
-            self._record_error("switch", f"cannot open source {spec!r}: {type(exc).__name__}: {exc}")
+            # The startup source's failure is the caller's to report (``safear serve`` says it once and exits).
+            self._record_error("switch", f"cannot open source {spec!r}: {type(exc).__name__}: {exc}",
+                               log_failure=log_failure)
             with self._cv:
                 self._opening.pop(fut, None)
                 if self._feed is None and not self._opening and not self._ready and not self._stop:
@@ -916,10 +919,11 @@ class PerceptionLoop:
         for obs in self._observers:
             obs.offer(result)
 
-    def _record_error(self, kind: str, message: str) -> None:
+    def _record_error(self, kind: str, message: str, *, log_failure: bool = True) -> None:
         self._counters.last_error = f"{kind}: {message}"
         self._counters.last_error_wall_s = time.time()
-        log.warning("%s: %s", kind, message)
+        if log_failure:
+            log.warning("%s: %s", kind, message)
 
     # ------------------------------------------------------------------ status
     def fps(self) -> float:

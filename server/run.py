@@ -235,7 +235,8 @@ def run_headless(
         _close(src)
         raise
     out.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be usable
-    source_frames = getattr(src, "num_frames", None)
+    # What the source holds in all (a limited open reports only the limit as num_frames).
+    source_frames = getattr(src, "total_frames", None) or getattr(src, "num_frames", None)
     if frames is not None:
         held = f"of the source's {source_frames}" if source_frames is not None else "of a live source"
         print(f"safear run: frame limit {frames} ({held}; {limit_reason})", file=sys.stderr)
@@ -246,7 +247,7 @@ def run_headless(
     writers = ([cv2.VideoWriter(str(out / f"overlay_{eye}.mp4"), fourcc, fps, (w, h)) for eye in ("left", "right")]
                if video else [])
     rows: list[dict[str, Any]] = []
-    total = min(frames, source_frames) if frames is not None and source_frames is not None else (frames or source_frames)
+    total = getattr(src, "num_frames", None) if frames is None else frames
     igtl = _start_igtl(cfg, pipe)
     t0 = time.perf_counter()
     # Stages 1-4 of frame n + 1 run beside stages 5-7 of frame n (Pipeline.stream); the source reads ahead

@@ -189,6 +189,8 @@ class DvrkRecordSource:
         self._pairs = pairer.flush()
         self.stats["late_frames"] = pairer.dropped_late
         self.stats["duplicate_frames"] = pairer.dropped_duplicate
+        self.total_frames = len(self._pairs)
+        """Frames of the whole session, whatever ``max_frames``."""
         if max_frames is not None:
             self._pairs = self._pairs[: int(max_frames)]
         self.num_frames = len(self._pairs)

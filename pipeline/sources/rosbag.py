@@ -111,7 +111,8 @@ class RosbagSource:
             described at the bag's image size.
         camera_info_check: how SafeAR's rectification compares with camera_info's R/P (None without camera_info).
         camera_info: the (left, right) ``CameraInfo`` used, or None.
-        num_frames: left images in the bag (an upper bound on the frames produced); ``fps`` from their stamps.
+        num_frames: left images in the bag, at most ``max_frames`` (an upper bound on the frames produced);
+            ``total_frames``: left images in the whole bag; ``fps`` from their stamps.
         image_topics: the (left, right) topics read; ``stats``: counters; ``error``: why a replay ended early.
     """
 
@@ -165,6 +166,8 @@ class RosbagSource:
         self.camera_info_check: RectificationCheck | None = None
         self.calibration = self._make_calibration(calibration)
         left_count = sum(c.msgcount for c in self._image_conns("left"))
+        self.total_frames = left_count
+        """Left images in the whole bag, whatever ``max_frames`` (what a limited replay leaves out)."""
         self.num_frames = left_count if max_frames is None else min(left_count, int(max_frames))
         diffs = np.diff(np.asarray(self._left_stamps))
         diffs = diffs[diffs > 0]

@@ -29,7 +29,7 @@ def test_serve_exposed_prints_token_and_stops_on_ctrl_c(tmp_path):
     port = _free_port()
     log = tmp_path / "serve.log"
     cmd = [sys.executable, "-c", "from server.cli import main; raise SystemExit(main())",
-           "serve", "--source", "dataset:/no/such/folder", "--host", "0.0.0.0", "--port", str(port)]
+           "serve", "--source", "sim", "--host", "0.0.0.0", "--port", str(port)]
     with open(log, "w") as fh:
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
@@ -49,7 +49,8 @@ def test_serve_exposed_prints_token_and_stops_on_ctrl_c(tmp_path):
         assert token, out
         state = httpx.get(base + "/api/state", timeout=5).json()
         assert state["auth_required"] is True
-        assert state["engine"]["state"] == "error" and "dataset folder not found" in state["engine"]["last_error"]
+        # An unopenable startup source ends `serve` (tests/e2e/test_run_cli.py); this one opened.
+        assert state["engine"]["state"] in ("starting", "running", "paused"), state["engine"]
         assert httpx.post(base + "/api/pause", timeout=5).status_code == 401
         r = httpx.post(base + "/api/pause", headers={"Authorization": f"Bearer {token.group(1)}"}, timeout=5)
         assert r.status_code == 200 and r.json()["paused"] is True
