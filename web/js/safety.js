@@ -13,7 +13,7 @@ export function frameAgeMs(captureMs, sendMs, recvLocalMs, nowMs = Date.now()) {
 }
 
 /**
- * The gauge reading for one instrument: {mm: number|null, reason: string|null, uncalibrated: boolean}.
+ * The gauge reading for one instrument: {mm: number|null, reason: string|null, uncalibrated?: true}.
  * `frame` is the newest telemetry frame message, `recvLocalMs` when it arrived. `uncalibrated`: the frame says
  * the distance rests on a missing calibration part (no hand-eye, or for PSM1 no hand-hand); the gauge labels it.
  */
@@ -23,9 +23,9 @@ export function gaugeReading(frame, recvLocalMs, key, { staleMs, connected, nowM
   const age = frameAgeMs(frame.capture_ms, frame.send_ms, recvLocalMs, nowMs);
   if (!(age <= staleMs)) return { mm: null, reason: `stale (${Number.isFinite(age) ? Math.round(age) : "?"} ms)` };
   const inst = frame[key];
-  const uncalibrated = !!(inst && inst.uncalibrated);
+  const tag = inst && inst.uncalibrated ? { uncalibrated: true } : {};
   if (!inst || inst.distance_mm === null || inst.distance_mm === undefined || !Number.isFinite(inst.distance_mm)) {
-    return { mm: null, reason: uncalibrated ? "uncalibrated" : "unknown", uncalibrated };
+    return { mm: null, reason: tag.uncalibrated ? "uncalibrated" : "unknown", ...tag };
   }
-  return { mm: inst.distance_mm, reason: null, uncalibrated };
+  return { mm: inst.distance_mm, reason: null, ...tag };
 }
