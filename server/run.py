@@ -29,8 +29,9 @@ from pipeline.types import FrameResult, Status
 
 
 SIM_DEFAULT_FRAMES = 300
-"""``safear run --source sim`` without ``--frames``: the simulator can render far more than a run needs (10 s at
-30 fps is one pass of the task's approach-and-retreat); recordings replay whole by default."""
+"""``safear run --source sim`` without ``--frames``: 10 s at 30 fps. The simulated task lasts 180 s (5400 frames
+with the default ``[sim]``), far more than a check needs and ~10 min of CPU; recordings replay whole by
+default."""
 
 
 def _vec(v: np.ndarray | None) -> list[float]:

@@ -151,6 +151,21 @@ def test_a_missing_dataset_folder_file_is_an_error(tmp_path, capsys):
     _one_line_error(rc, err, "dataset.json")
 
 
+@pytest.mark.parametrize("option,name,content", [
+    ("--preop", "absent.stl", None),
+    ("--calibration", "calib.yaml", "%YAML:1.0\nimage_width: 640\n"),
+])
+def test_serve_refuses_unusable_files_before_serving(tmp_path, capsys, monkeypatch, option, name, content):
+    import server.app
+
+    path = tmp_path / name
+    if content is not None:
+        path.write_text(content)
+    monkeypatch.setattr(server.app, "serve", lambda *a, **kw: pytest.fail("serve started"))
+    rc, _, err = _run(["serve", option, str(path)], capsys)
+    _one_line_error(rc, err, name)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
