@@ -10,6 +10,7 @@ Conventions (everywhere in SafeAR):
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,11 +58,16 @@ def uncalibrated_arms(status: Status) -> dict[str, bool]:
     return {"psm1": eye or bool(status & Status.HAND_HAND_UNCALIBRATED), "psm2": eye}
 
 
-def stamp_ns_of(stamp_s: float) -> int:
-    """Integer nanoseconds of a float stamp (for sources whose clock is a float: the simulator, old datasets).
-    Sources that read integer stamps (ROS headers, recorder sidecars) pass those on instead: an epoch stamp
-    in float64 seconds is only exact to ~240 ns."""
-    return int(round(float(stamp_s) * 1e9))
+def stamp_ns_of(stamp_s: float) -> int | None:
+    """Integer nanoseconds of a float stamp (for sources whose clock is a float: the simulator, old datasets);
+    None for a stamp that is not a finite number (bad input is carried, never raised on). Sources that read
+    integer stamps (ROS headers, recorder sidecars) pass those on instead: an epoch stamp in float64 seconds is
+    only exact to ~240 ns."""
+    try:
+        value = float(stamp_s)
+    except (TypeError, ValueError):
+        return None
+    return int(round(value * 1e9)) if math.isfinite(value) else None
 
 
 @dataclass(frozen=True)
@@ -125,7 +131,7 @@ class StereoFrame:
     """Set by a source when the pair or kinematics are too far apart in time to trust."""
     stamp_ns: int | None = None
     """Capture time, int ns (source clock), exactly as the source recorded it (a ROS header stamp); sources
-    with integer stamps set it, otherwise it is ``stamp_s`` rounded to ns."""
+    with integer stamps set it, otherwise it is ``stamp_s`` rounded to ns (None when that is not finite)."""
 
     def __post_init__(self) -> None:
         self.stamp_ns = stamp_ns_of(self.stamp_s) if self.stamp_ns is None else int(self.stamp_ns)

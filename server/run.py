@@ -43,7 +43,7 @@ def frame_row(result: FrameResult, pipe: Pipeline, preop_points: np.ndarray | No
     row: dict[str, Any] = {
         "seq": result.seq,
         "stamp_s": result.stamp_s,
-        "stamp_ns": int(result.stamp_ns),  # exact: the source's integer stamp, never through float seconds
+        "stamp_ns": result.stamp_ns,  # exact: the source's integer stamp, never through float seconds
         "status": "|".join(result.status.names()) or "OK",
         "status_code": int(result.status),
         "registration_mode": result.registration.mode,
@@ -277,7 +277,10 @@ def run_headless(
         if igtl is not None:
             igtl.close()
     wall = time.perf_counter() - t0
-    pd.DataFrame(rows).to_parquet(out / "frames.parquet", index=False)
+    table = pd.DataFrame(rows)
+    if len(table) and table["stamp_ns"].isna().any():  # a frame without a usable stamp: nullable int64, not float
+        table["stamp_ns"] = table["stamp_ns"].astype("Int64")
+    table.to_parquet(out / "frames.parquet", index=False)
     summary = summarize(rows, wall, risk_m=cfg.overlay.risk_m)
     summary["source"] = source
     summary["frames_limit"] = frames
