@@ -607,6 +607,17 @@ def _frame_text(packet: FramePacket, loop: PerceptionLoop) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- serve
+def _await_startup_source(loop: PerceptionLoop, spec: str) -> None:
+    """Wait until the startup source is open; raise ``SourceError`` (``safear: ...``, exit 2) when it cannot be,
+    so that ``safear serve`` never serves an idle console for a source the user named."""
+    from pipeline.sources import SourceError
+
+    fut = loop.initial_open
+    exc = fut.exception() if fut is not None else None
+    if exc is not None:
+        raise SourceError(f"cannot open the startup source {spec!r}: {exc}") from exc
+
+
 def serve(
     cfg: SafeARConfig,
     *,
@@ -635,20 +646,33 @@ def serve(
     from server.igtl import attach_igtl
     from server.scene3d import Scene3D
 
-    host = host or cfg.server.host
-    port = port or cfg.server.port
-    build = build_web.ensure_built()
     certfile = str(ssl_certfile or cfg.server.ssl_certfile or "") or None
     keyfile = str(ssl_keyfile or cfg.server.ssl_keyfile or "") or None
     if bool(certfile) != bool(keyfile):
         raise ValueError("TLS needs both a certificate and its key (--ssl-certfile and --ssl-keyfile)")
     tls = certfile is not None
-    policy = make_policy(cfg, host, tls=tls)
-    pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides) if matrix_overrides else None
+    # A pre-op model named on the command line / in the config must load: a source whose pipeline cannot be
+    # built with it fails to open (the startup source ends the command, a switch keeps the current source).
+    pipeline_factory = functools.partial(build_pipeline, matrix_overrides=matrix_overrides, strict_preop=True)
     loop = PerceptionLoop(cfg, source, pipeline_factory=pipeline_factory)
-    igtl = attach_igtl(loop, cfg)  # None unless [igtl] enabled; a busy port raises IgtlError before anything starts
+    loop.start()
+    try:
+        _await_startup_source(loop, source)  # before anything is served or bound
+    except BaseException:
+        loop.stop()
+        raise
+    host = host or cfg.server.host
+    port = port or cfg.server.port
+    build = build_web.ensure_built()
+    policy = make_policy(cfg, host, tls=tls)
+    try:
+        igtl = attach_igtl(loop, cfg)  # None unless [igtl] enabled; a busy port raises IgtlError before serving
+    except BaseException:
+        loop.stop()
+        raise
     viser_server = viser.ViserServer(host="127.0.0.1", port=cfg.server.viser_port, label="SafeAR", verbose=False)
     try:
+        # Listeners added now get the active source's context at once (add_context_listener).
         scene = Scene3D(viser_server, cfg)
         loop.add_context_listener(scene.set_context)
         loop.add_observer(scene.observe, name="scene3d")
@@ -672,7 +696,6 @@ def serve(
                       "in clear text; use --ssl-certfile/--ssl-keyfile or --self-signed DIR", file=sys.stderr)
         elif policy.required:
             print(f"  state-changing actions need a bearer token (from [server] token): {policy.token}")
-        loop.start()
         uvicorn.run(
             app, host=host, port=port, log_level="warning", ws_per_message_deflate=False,
             timeout_graceful_shutdown=3, ssl_certfile=certfile, ssl_keyfile=keyfile,
