@@ -36,7 +36,7 @@ import numpy as np
 from pipeline.config import SafeARConfig
 from pipeline.distance.capsule import InstrumentDistancer, correct_psm1
 from pipeline.geometry.calibration import StereoCalibration
-from pipeline.perception.disparity import make_disparity, vessel_window
+from pipeline.perception.disparity import SearchRange, estimate_search_range, make_disparity, vessel_window
 from pipeline.perception.preprocess import FrameError, Rectifier
 from pipeline.perception.reconstruction import Reprojector
 from pipeline.perception.segmentation import VesselSegmenter
@@ -130,6 +130,11 @@ class Pipeline:
         self.rectifier = Rectifier.from_config(calibration, cfg.camera)
         self.rectified = self.rectifier.rectified
         self.disparity = make_disparity(cfg.disparity)
+        self.search_range = SearchRange.fixed(cfg.disparity)
+        """The disparity search range in use; ``[disparity] range = "auto"`` re-estimates it on the first frame
+        and after each re-register request (``estimate_search_range``)."""
+        self._range_due = threading.Event()
+        self._range_due.set()
         self.segmenter = VesselSegmenter(cfg.segmentation)
         self.reprojector = Reprojector(self.rectified, calibration.T_lcam_ecm, cfg.reconstruction)
         self.registrar = Registrar(preop, cfg.registration) if preop is not None else None
@@ -148,8 +153,10 @@ class Pipeline:
 
     # ------------------------------------------------------------------ control
     def request_global_registration(self) -> None:
-        """Run global (FPFH + RANSAC) registration on the next frame (thread-safe)."""
+        """Run global (FPFH + RANSAC) registration on the next frame (thread-safe); the disparity search
+        range is re-estimated too (the scene may have changed)."""
         self._global_requested.set()
+        self._range_due.set()
 
     def close(self) -> None:
         """Stop the worker thread (a closed pipeline runs its stages sequentially)."""
@@ -209,9 +216,10 @@ class Pipeline:
         rect_left, rect_right = per.rect_left, per.rect_right
         mask, seg_ms, seg_error = self._segment(per.frame, rect_left)
         per.timer.ms["segmentation"] = seg_ms
-        dc = self.cfg.disparity
+        dc, sr = self.cfg.disparity, self.search_range
         window = None if mask is None else vessel_window(
-            mask, margin=dc.region_margin, search=dc.min_disparity + dc.num_disparities)
+            mask, margin=dc.region_margin, search=sr.min_disparity + sr.num_disparities,
+            min_disparity=sr.min_disparity)
         if window is None:
             return mask, None, seg_error
         rows, cols = window
@@ -287,7 +295,10 @@ class Pipeline:
                 per.status |= Status.STAGE_ERROR
                 per.messages.append(f"preprocess: {type(exc).__name__}: {exc}")
 
-        # 2-4. disparity, segmentation, masked reprojection
+        # 2-4. disparity (its search range first, at start and after re-register), segmentation, reprojection
+        if per.rect_left is not None and self._range_due.is_set():
+            self._range_due.clear()
+            guarded("disparity", lambda: self._update_search_range(per))
         if per.rect_left is not None:
             stages = self._vessel_first if self.cfg.disparity.region == "vessel" else self._frame_concurrent
             per.mask, per.disparity, seg_error = stages(per)
@@ -400,6 +411,15 @@ class Pipeline:
             messages=messages,
             truth=frame.truth,
         )
+
+    def _update_search_range(self, per: Perceived) -> None:
+        sr = estimate_search_range(per.rect_left, per.rect_right, self.cfg.disparity,
+                                   doffs_px=self.rectified.doffs_px)
+        if (sr.min_disparity, sr.num_disparities) != (self.search_range.min_disparity,
+                                                      self.search_range.num_disparities):
+            self.disparity = make_disparity(self.cfg.disparity, search=sr)
+        self.search_range = sr
+        per.messages.append(sr.describe())
 
     def _distance(self, tip: np.ndarray, rcm: np.ndarray, cloud: np.ndarray | None, reg: RegistrationState):
         return self.distancer(

@@ -33,6 +33,7 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
+from pipeline.geometry.rectified import add_rectified_parser
 from pipeline.geometry.calibration import CalibrationError, StereoCalibration
 from pipeline.geometry.camera_calibration import (
     Board,
@@ -562,6 +563,7 @@ def add_calibrate_parsers(
     """
     cal = subparsers.add_parser("calibrate", help="camera, hand-hand and hand-eye calibration (docs/calibration.md)")
     sub = cal.add_subparsers(dest="calibrate_command", required=True)
+    add_rectified_parser(sub)  # pipeline/geometry/rectified.py: calibrate rectified
 
     def common(p: argparse.ArgumentParser, *, update: bool) -> None:
         p.add_argument("--out", type=Path, default=None,

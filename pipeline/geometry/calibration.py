@@ -28,8 +28,10 @@ class CalibrationError(ValueError):
 class RectifiedStereo:
     """The rectified stereo geometry at one image size (typically the 640x360 working size).
 
-    After rectification both cameras share intrinsics ``K`` and differ by a pure x translation, so
-    depth = f * b / disparity and a rect_lcam point (x, y, z) projects to u = f x / z + cx.
+    After rectification both cameras share focal length and principal-point row and differ by a pure x
+    translation; their principal-point columns may differ by ``doffs_px`` (input that arrives already
+    rectified, Middlebury's ``doffs``), so depth = f * b / (disparity + doffs) and a rect_lcam point
+    (x, y, z) projects to u = f x / z + cx in the left image and to u = f (x - b) / z + cx + doffs in the right.
     """
 
     size: tuple[int, int]
@@ -44,6 +46,18 @@ class RectifiedStereo:
     """(4, 4) rotation R1 that maps unrectified lcam points into rect_lcam."""
     T_rect_rcam: np.ndarray
     """(4, 4) rotation R2 that maps unrectified rcam points into rect_rcam."""
+    doffs_px: float = 0.0
+    """cx_right - cx_left of the rectified cameras at ``size``, px (P2[0, 2] - P1[0, 2]; Middlebury's
+    ``doffs``): 0 after SafeAR's own (zero-disparity) rectification; depth = f b / (d + doffs_px)."""
+
+    @property
+    def Q(self) -> np.ndarray:
+        """(4, 4) OpenCV disparity-to-depth matrix (``cv2.reprojectImageTo3D``): (u, v, d, 1) -> homogeneous
+        rect_lcam point, m; includes ``doffs_px`` (Q[3, 3] = doffs / b)."""
+        f, cx, cy = float(self.K[0, 0]), float(self.K[0, 2]), float(self.K[1, 2])
+        b = self.baseline_m
+        return np.array([[1.0, 0.0, 0.0, -cx], [0.0, 1.0, 0.0, -cy], [0.0, 0.0, 0.0, f],
+                         [0.0, 0.0, 1.0 / b, self.doffs_px / b]])
 
     @property
     def focal_px(self) -> float:
@@ -80,15 +94,43 @@ class StereoCalibration:
     """Where the parameters came from ("simulator truth", "safear calibrate camera", "camera_info", ...)."""
 
     # ------------------------------------------------------------------ rectification
+    @property
+    def is_rectified(self) -> bool:
+        """The cameras are already rectified: no distortion, no rotation, a baseline along x only, the same
+        fx and fy and no skew; principal points may differ (cx by Middlebury's ``doffs``; a cy offset is
+        corrected by the rectifying remap). ``rectify`` then keeps the images' own geometry (re-rectifying
+        with cv2.stereoRectify would zoom and shift them)."""
+        K1, K2 = self.K_left, self.K_right
+        t = self.T_rcam_lcam[:3, 3]
+        tol = 1e-9
+        return bool(
+            not np.any(np.abs(self.D_left) > tol) and not np.any(np.abs(self.D_right) > tol)
+            and np.allclose(self.T_rcam_lcam[:3, :3], np.eye(3), rtol=0.0, atol=1e-9)
+            and t[0] < 0 and abs(t[1]) <= 1e-9 and abs(t[2]) <= 1e-9
+            and np.isclose(K1[0, 0], K2[0, 0], rtol=1e-9) and np.isclose(K1[1, 1], K2[1, 1], rtol=1e-9)
+            and abs(K1[0, 1]) <= tol and abs(K2[0, 1]) <= tol
+        )
+
     def rectify(self, size: tuple[int, int] | None = None, *, alpha: float = 0.0) -> RectifiedStereo:
-        """Rectification (cv2.stereoRectify, zero-disparity principal points) scaled to ``size`` (w, h)."""
+        """Rectification (cv2.stereoRectify, zero-disparity principal points) scaled to ``size`` (w, h).
+
+        Already-rectified cameras (``is_rectified``) keep their geometry: R1 = R2 = I, P1 = K_left,
+        P2 = K_right with cy set to the left one's (the remap shifts the right image by any cy difference),
+        so ``doffs_px`` = cx_right - cx_left."""
         w, h = self.image_size
         R = self.T_rcam_lcam[:3, :3]
         t = self.T_rcam_lcam[:3, 3]
-        R1, R2, P1, P2, _Q, _, _ = cv2.stereoRectify(
-            self.K_left, self.D_left, self.K_right, self.D_right, (w, h), R, t,
-            flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
-        )
+        if self.is_rectified:
+            R1 = R2 = np.eye(3)
+            P1 = np.hstack([self.K_left, np.zeros((3, 1))])
+            K2 = self.K_right.copy()
+            K2[1, 2] = self.K_left[1, 2]
+            P2 = np.hstack([K2, np.array([[K2[0, 0] * t[0]], [0.0], [0.0]])])
+        else:
+            R1, R2, P1, P2, _Q, _, _ = cv2.stereoRectify(
+                self.K_left, self.D_left, self.K_right, self.D_right, (w, h), R, t,
+                flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+            )
         out_w, out_h = size if size is not None else (w, h)
         sx, sy = out_w / w, out_h / h
         S = np.diag([sx, sy, 1.0])
@@ -100,7 +142,7 @@ class StereoCalibration:
         baseline = float(-P2s[0, 3] / P2s[0, 0])
         return RectifiedStereo(
             size=(int(out_w), int(out_h)), K=K, P1=P1s, P2=P2s, baseline_m=baseline,
-            T_rect_lcam=make_T(R1), T_rect_rcam=make_T(R2),
+            T_rect_lcam=make_T(R1), T_rect_rcam=make_T(R2), doffs_px=float(P2s[0, 2] - P1s[0, 2]),
         )
 
     @property

@@ -19,12 +19,26 @@ against a plain SAD cost brings that below 0.05 px and lowers the mean error on 
 0.21 to 0.13 px, while leaving Middlebury motorcycle's gross-error rates unchanged (bad-2 18.36 -> 18.38 %,
 EPE 1.005 -> 0.990 px).
 
-Pixels an estimator marks invalid (below ``min_disparity`` or negative, failed left-right or uniqueness
-check, speckle-filtered, the left border where the search range does not fit) are NaN.
+Pixels an estimator marks invalid (below the search range, failed left-right or uniqueness check,
+speckle-filtered, the left border where the search range does not fit) are NaN. Disparities are signed: input
+that arrived already rectified with principal points ``doffs`` px apart (``RectifiedStereo.doffs_px``) has
+valid negative disparities down to ``-doffs`` (depth f b / (d + doffs)).
+
+Search range (``range``): "fixed" searches ``min_disparity .. min_disparity + num_disparities - 1``; "auto"
+(the default) measures the scene's disparities from sparse feature matches (``estimate_search_range``: ORB or
+SIFT, Lowe's ratio test, the rectified epipolar row check) at start and on every re-register (the runner calls
+it) and takes robust percentiles plus a margin, rounded outward to multiples of 16 (OpenCV's numDisparities
+must be one; rounding the minimum too keeps the matcher unchanged across small changes of the estimate),
+joined with the fixed range (sparse features miss texture-poor surfaces such as the vessel itself, so "auto"
+extends the configured range, it never narrows it) and clamped to what the geometry allows (d > -doffs).
+On the simulator the estimate lies inside the fixed 0..48 and the range stays exactly that; on the shared
+in-vivo pairs (negative disparities, doffs about 48 px at 640x480) it becomes -32..48.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import cv2
@@ -37,7 +51,12 @@ class DisparityConfig(BaseModel):
     method: Literal["sgbm", "bm", "sgbm_wls", "sgbm_net"] = "sgbm"
     """Estimator: OpenCV SGBM (3-way), block matching, SGBM followed by the WLS filter, or SGBM refined by the
     learned network of ``pipeline/stereo/refine.py`` (committed weights; needs torch)."""
+    range: Literal["auto", "fixed"] = "auto"
+    """Search range: "fixed" = ``min_disparity`` .. + ``num_disparities``; "auto" = that range extended to the
+    disparities sparse feature matches measure at start and on re-register (``estimate_search_range``)."""
     min_disparity: int = 0
+    """Lowest disparity searched, px at working resolution; signed (negative for already-rectified input whose
+    principal points differ: ``RectifiedStereo.doffs_px``)."""
     num_disparities: int = 48
     """Search range, px at working resolution; a multiple of 16. SGBM's time grows with it, so keep it only as
     large as the scene needs: 48 px covers depths beyond f b / 48 = 42 mm for the simulated endoscope
@@ -79,11 +98,46 @@ class DisparityConfig(BaseModel):
     Measured on motorcycle: thresholding at 50 drops density 0.91 -> 0.78 and raises bad-2 15.6 -> 25 %
     (missing counted wrong) while EPE on the kept pixels falls 1.3 -> 0.7 px."""
 
-    @field_validator("num_disparities")
+    range_features: Literal["orb", "sift"] = "orb"
+    """Feature detector of the "auto" range: ORB (binary, fast: about 10-30 ms at 640x480) or SIFT."""
+    range_percentile: float = 2.0
+    """"auto": the range spans the ``range_percentile`` .. ``100 - range_percentile`` percentiles of the matched
+    disparities (robust to the few wrong matches that pass the ratio and row checks)."""
+    range_margin_px: float = 4.0
+    """"auto": px added on both sides of the percentile range before rounding to multiples of 16."""
+    range_min_matches: int = 30
+    """"auto": fewer matches than this keeps the fixed range (too little evidence)."""
+    range_row_tolerance_px: float = 1.5
+    """"auto": a match is kept only if its rows differ by at most this (rectified images: same row), px."""
+    range_max_disparities: int = 256
+    """"auto": the widest search range it may choose, px (multiple of 16): SGBM's time grows with it."""
+
+    @field_validator("num_disparities", "range_max_disparities")
     @classmethod
     def _multiple_of_16(cls, v: int) -> int:
         if v <= 0 or v % 16:
             raise ValueError("must be a positive multiple of 16")
+        return v
+
+    @field_validator("range_percentile")
+    @classmethod
+    def _percentile(cls, v: float) -> float:
+        if not 0.0 <= v < 50.0:
+            raise ValueError("must be in 0..50 (exclusive)")
+        return v
+
+    @field_validator("range_margin_px", "range_row_tolerance_px")
+    @classmethod
+    def _non_negative_px(cls, v: float) -> float:
+        if v < 0:
+            raise ValueError("must be >= 0")
+        return v
+
+    @field_validator("range_min_matches")
+    @classmethod
+    def _at_least_one(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError("must be >= 1")
         return v
 
     @field_validator("region_margin")
@@ -130,13 +184,13 @@ def fixed_to_disparity(raw: np.ndarray, *, min_disparity: int = 0) -> np.ndarray
 
     Args:
         raw: (h, w) int16 disparity * 16 as ``StereoSGBM``/``StereoBM.compute`` return it.
-        min_disparity: the matcher's minimum disparity; anything below it (OpenCV writes
-            ``(min_disparity - 1) * 16`` for invalid pixels) and anything negative is invalid.
+        min_disparity: the matcher's minimum disparity (signed); anything below it is invalid (OpenCV writes
+            ``(min_disparity - 1) * 16`` for invalid pixels). Negative disparities at or above it are valid.
     Returns:
         (h, w) float32 disparity, px.
     """
     d = raw.astype(np.float32) * np.float32(1.0 / 16.0)
-    d[(raw < min_disparity * 16) | (raw < 0)] = np.nan
+    d[raw < min_disparity * 16] = np.nan
     return d
 
 
@@ -251,7 +305,8 @@ def _gradient_u8(grey: np.ndarray, cap: int) -> np.ndarray:
     return cv2.convertScaleAbs(np.clip(gx, -cap, cap) + cap)
 
 
-def vessel_window(mask: np.ndarray, *, margin: int, search: int) -> tuple[slice, slice] | None:
+def vessel_window(mask: np.ndarray, *, margin: int, search: int,
+                  min_disparity: int = 0) -> tuple[slice, slice] | None:
     """The image window that matching needs for the disparity of every mask pixel.
 
     Args:
@@ -259,6 +314,8 @@ def vessel_window(mask: np.ndarray, *, margin: int, search: int) -> tuple[slice,
         margin: px added on every side of the mask's bounding box.
         search: ``min_disparity + num_disparities``: the window also reaches this far left of the box, so that
             the estimator's own invalid left border (no room for the search range) falls outside the box.
+        min_disparity: the search range's lower end; when negative the window also reaches ``-min_disparity``
+            px right of the box (a negative disparity matches a right-image pixel right of the left one).
     Returns:
         (rows, cols) slices into the (h, w) image, or None when the mask is empty. The window is at least
         ``search + 16`` px wide when the image allows (SGBM needs more columns than its search range).
@@ -269,7 +326,8 @@ def vessel_window(mask: np.ndarray, *, margin: int, search: int) -> tuple[slice,
     cols = np.flatnonzero(mask.any(axis=0))
     h, w = mask.shape
     y0, y1 = max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, h)
-    x0, x1 = max(int(cols[0]) - margin - search, 0), min(int(cols[-1]) + 1 + margin, w)
+    x0 = max(int(cols[0]) - margin - max(search, 0), 0)
+    x1 = min(int(cols[-1]) + 1 + margin + max(-min_disparity, 0), w)
     short = search + 16 - (x1 - x0)
     if short > 0:
         x1 = min(x1 + short, w)
@@ -410,8 +468,121 @@ class SgbmWlsDisparity:
         return d
 
 
-def make_disparity(cfg: DisparityConfig) -> DisparityEstimator:
-    """The estimator that ``cfg.method`` names, with its matchers built."""
+@dataclass(frozen=True)
+class SearchRange:
+    """A disparity search range and where it came from."""
+
+    min_disparity: int
+    """Lowest disparity searched, px (signed)."""
+    num_disparities: int
+    """Number of disparities searched, px (multiple of 16)."""
+    source: str = "fixed"
+    """"fixed" (the configuration), "auto" (estimated) or "fixed (...)" saying why the estimate was not used."""
+    matches: int = 0
+    """Feature matches the estimate used (0 for a fixed range)."""
+    measured: tuple[float, float] | None = None
+    """(low, high) percentile disparities of the matches, px; None when not measured."""
+
+    @property
+    def max_disparity(self) -> int:
+        """Highest disparity searched, px."""
+        return self.min_disparity + self.num_disparities - 1
+
+    @classmethod
+    def fixed(cls, cfg: DisparityConfig, why: str = "") -> "SearchRange":
+        return cls(int(cfg.min_disparity), int(cfg.num_disparities), f"fixed ({why})" if why else "fixed")
+
+    def describe(self) -> str:
+        text = f"disparity search {self.min_disparity}..{self.max_disparity} px ({self.source}"
+        if self.measured is not None:
+            text += f"; {self.matches} matches span {self.measured[0]:.1f}..{self.measured[1]:.1f} px"
+        return text + ")"
+
+
+def match_features(
+    rect_left: np.ndarray,
+    rect_right: np.ndarray,
+    *,
+    features: Literal["orb", "sift"] = "orb",
+    ratio: float = 0.8,
+    row_tolerance_px: float = 1.5,
+    max_features: int = 2000,
+) -> np.ndarray:
+    """Sparse left-right correspondences of a rectified pair.
+
+    Args:
+        rect_left, rect_right: (h, w[, 3]) uint8 rectified images (BGR or grey), same shape.
+        features: "orb" (Hamming distance) or "sift" (L2).
+        ratio: Lowe's ratio test: keep a match whose best distance is below ``ratio`` x the second best.
+        row_tolerance_px: keep matches whose rows differ by at most this (the epipolar constraint of a
+            rectified pair), px.
+        max_features: features detected per image.
+    Returns:
+        (N, 4) float64 rows (u_left, v_left, u_right, v_right), px; disparity = u_left - u_right.
+    """
+    _check_pair(rect_left, rect_right)
+    gl, gr = _grey(rect_left), _grey(rect_right)
+    if features == "sift":
+        det, norm = cv2.SIFT_create(nfeatures=max_features), cv2.NORM_L2
+    else:
+        det, norm = cv2.ORB_create(nfeatures=max_features), cv2.NORM_HAMMING
+    kl, dl = det.detectAndCompute(gl, None)
+    kr, dr = det.detectAndCompute(gr, None)
+    if dl is None or dr is None or len(kl) < 2 or len(kr) < 2:
+        return np.zeros((0, 4))
+    pairs = cv2.BFMatcher(norm).knnMatch(dl, dr, k=2)
+    rows = [(*kl[m[0].queryIdx].pt, *kr[m[0].trainIdx].pt) for m in pairs
+            if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    out = np.asarray(rows, np.float64).reshape(-1, 4)
+    return out[np.abs(out[:, 1] - out[:, 3]) <= row_tolerance_px]
+
+
+def estimate_search_range(
+    rect_left: np.ndarray,
+    rect_right: np.ndarray,
+    cfg: DisparityConfig,
+    *,
+    doffs_px: float | None = None,
+) -> SearchRange:
+    """The disparity search range for a rectified pair (``[disparity] range``; module docstring).
+
+    Args:
+        rect_left, rect_right: (h, w, 3) uint8 BGR rectified pair at working resolution.
+        cfg: the disparity configuration (``range`` "fixed" returns ``SearchRange.fixed(cfg)`` at once).
+        doffs_px: cx_right - cx_left of the rectified cameras, px (``RectifiedStereo.doffs_px``); a disparity
+            must exceed ``-doffs_px`` (points beyond infinity do not exist), so the range starts no lower.
+            None: unknown geometry (a bare image pair), no clamp.
+    Returns:
+        The range: ``min_disparity`` a multiple of 16 (or the geometric limit), ``num_disparities`` a multiple
+        of 16 at most ``range_max_disparities``; ``source`` says "auto" or why the fixed range was kept.
+    """
+    if cfg.range == "fixed":
+        return SearchRange.fixed(cfg)
+    m = match_features(rect_left, rect_right, features=cfg.range_features,
+                       row_tolerance_px=cfg.range_row_tolerance_px)
+    d = m[:, 0] - m[:, 2]
+    if doffs_px is not None:
+        d = d[d > -doffs_px]
+    if d.size < cfg.range_min_matches:
+        return SearchRange.fixed(cfg, f"{d.size} feature matches, fewer than {cfg.range_min_matches}")
+    lo, hi = (float(x) for x in np.percentile(d, [cfg.range_percentile, 100.0 - cfg.range_percentile]))
+    low = min(16 * math.floor((lo - cfg.range_margin_px) / 16.0), cfg.min_disparity)
+    high = max(hi + cfg.range_margin_px, cfg.min_disparity + cfg.num_disparities - 1)
+    if doffs_px is not None:
+        low = max(low, math.floor(-doffs_px))  # -doffs: a point at infinity
+    num = 16 * math.ceil((high - low + 1) / 16.0)
+    if num > cfg.range_max_disparities:
+        return SearchRange.fixed(cfg, f"matches span {lo:.1f}..{hi:.1f} px, wider than range_max_disparities "
+                                      f"{cfg.range_max_disparities}")
+    return SearchRange(int(low), int(num), "auto", int(d.size), (lo, hi))
+
+
+def make_disparity(cfg: DisparityConfig, *, search: SearchRange | None = None) -> DisparityEstimator:
+    """The estimator that ``cfg.method`` names, with its matchers built; ``search`` replaces the configured
+    ``min_disparity`` / ``num_disparities`` (an ``estimate_search_range`` result)."""
+    if search is not None:
+        cfg = cfg.model_copy(update={"min_disparity": search.min_disparity,
+                                     "num_disparities": search.num_disparities})
     if cfg.method == "sgbm":
         return SgbmDisparity(cfg)
     if cfg.method == "bm":

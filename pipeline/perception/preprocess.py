@@ -36,6 +36,9 @@ class CameraConfig(BaseModel):
     work_width: int = 640
     """Working resolution of every perception stage, px (paper: 640x360)."""
     work_height: int = 360
+    """Working height, px, for cameras of the working size's aspect ratio; a calibration of another aspect
+    ratio keeps ``work_width`` and its own aspect (a 4:3 1280x960 endoscope works at 640x480:
+    ``working_size``)."""
     calibration: str = ""
     """Calibration file (docs/calibration.md); empty = the simulator's true parameters."""
     prefilter: Literal["auto", "none", "area", "box"] = "auto"
@@ -56,6 +59,20 @@ class FrameError(ValueError):
 
     The runner turns it into a ``Status`` flag (LEFT_MISSING / RIGHT_MISSING / FRAME_CORRUPT) for the frame.
     """
+
+
+def working_size(native_size: tuple[int, int], work_size: tuple[int, int]) -> tuple[int, int]:
+    """The working size for cameras of ``native_size`` (w, h): ``work_size`` when it keeps their aspect ratio
+    (within 0.1 %), else ``work_size``'s width with the native aspect (height rounded): the pipeline's
+    pixels stay square and no part of the picture is cropped or padded.
+
+    >>> working_size((1920, 1080), (640, 360)), working_size((1280, 960), (640, 360))
+    ((640, 360), (640, 480))
+    """
+    (W, H), (w, h) = native_size, work_size
+    if abs(w / W - h / H) <= 1e-3 * max(w / W, h / H):
+        return int(w), int(h)
+    return int(w), max(16, int(round(w * H / W)))
 
 
 def check_image(image: object, *, name: str = "image") -> np.ndarray:
@@ -142,7 +159,8 @@ class Rectifier:
 
     Args:
         calibration: the stereo calibration at its native ``image_size``.
-        work_size: (width, height) of the output, px; must keep the native aspect ratio.
+        work_size: (width, height) of the output, px; when it does not keep the calibration's aspect ratio,
+            the output keeps its width and the native aspect (``working_size``; ``self.work_size``).
         prefilter: see ``CameraConfig.prefilter``.
     """
 
@@ -156,7 +174,7 @@ class Rectifier:
         if prefilter not in ("auto", "none", "area", "box"):
             raise ValueError(f"prefilter must be 'auto', 'none', 'area' or 'box', got {prefilter!r}")
         self.calibration = calibration
-        self.work_size = (int(work_size[0]), int(work_size[1]))
+        self.work_size = working_size(calibration.image_size, (int(work_size[0]), int(work_size[1])))
         self.prefilter = prefilter
         self.rectified: RectifiedStereo = calibration.rectify(self.work_size)
         """Rectified geometry of the output images (shared K, baseline, T_rect_lcam, T_rect_rcam)."""

@@ -1,7 +1,10 @@
 """Stage 4 - masked reprojection: disparity + vessel mask -> vessel point cloud in ecm (paper Eq. 1-2).
 
 Eq. 1: depth z = b f / d (rect_lcam, m), with b the rectified baseline (m), f the rectified focal length (px)
-and d the disparity (px). A pixel (u, v) with depth z is the rect_lcam point
+and d the disparity (px); for input that arrived already rectified with the principal points ``doffs`` px
+apart (cx_right - cx_left, Middlebury's convention; ``RectifiedStereo.doffs_px``) z = b f / (d + doffs), so a
+disparity may be negative and still be valid. This is exactly OpenCV's ``Q`` reprojection
+(``RectifiedStereo.Q``, ``cv2.reprojectImageTo3D``). A pixel (u, v) with depth z is the rect_lcam point
 ``z * ((u - cx) / fx, (v - cy) / fy, 1)``.
 Eq. 2: ``p_ecm = inv(T_lcam_ecm) @ inv(T_rect_lcam) @ p_rect`` (hand-eye, then the rectifying rotation R1).
 """
@@ -25,17 +28,22 @@ class ReconstructionConfig(BaseModel):
     """Voxel down-sampling of the vessel cloud, m (0 = off)."""
 
 
-def disparity_to_depth(disparity: np.ndarray, focal_px: float, baseline_m: float) -> np.ndarray:
-    """Paper Eq. 1: depth = b f / d.
+def disparity_to_depth(disparity: np.ndarray, focal_px: float, baseline_m: float, *,
+                       doffs_px: float = 0.0) -> np.ndarray:
+    """Paper Eq. 1: depth = b f / (d + doffs).
 
     Args:
-        disparity: (...) float px; NaN, infinite, zero or negative = invalid.
+        disparity: (...) float px; NaN, infinite, or ``d + doffs_px <= 0`` (at or behind infinity) = invalid.
         focal_px: rectified focal length, px (at the disparity's resolution).
         baseline_m: rectified stereo baseline, m.
+        doffs_px: cx_right - cx_left of the rectified cameras, px at the disparity's resolution (0 after a
+            zero-disparity rectification).
     Returns:
         (...) float32 depth along the rectified optical axis, m; NaN where the disparity is invalid.
     """
     d = np.asarray(disparity, dtype=np.float32)
+    if doffs_px:
+        d = d + np.float32(doffs_px)
     valid = np.isfinite(d) & (d > 0)
     out = np.full(d.shape, np.nan, np.float32)
     np.divide(np.float32(focal_px * baseline_m), d, out=out, where=valid)
@@ -80,11 +88,11 @@ class Reconstruction:
     """One frame's masked reprojection."""
 
     points_ecm: np.ndarray
-    """(N, 3) float32 m, ecm: vessel points (masked, finite positive disparity, depth within
+    """(N, 3) float32 m, ecm: vessel points (masked, finite disparity with d + doffs > 0, depth within
     [min_depth_m, max_depth_m]), voxel-downsampled when ``voxel_m`` > 0."""
     depth_m: np.ndarray
-    """(h, w) float32 m, rect_lcam z of every pixel with a positive disparity (not masked, not range
-    limited); NaN invalid."""
+    """(h, w) float32 m, rect_lcam z of every pixel with a valid disparity (d + doffs > 0; not masked, not
+    range limited); NaN invalid."""
     n_mask_px: int
     """Pixels in the vessel mask."""
     n_valid_px: int
@@ -117,6 +125,8 @@ class Reprojector:
         self.rays = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((1, 1))), axis=-1).astype(np.float32)
         self.fb = float(rectified.focal_px * rectified.baseline_m)
         """f * b, px m."""
+        self.doffs_px = float(rectified.doffs_px)
+        """cx_right - cx_left, px: depth = fb / (d + doffs)."""
         # Paper Eq. 2: p_ecm = inv(T_lcam_ecm) @ inv(T_rect_lcam) @ p_rect.
         self.T_ecm_rect = invert(T_lcam_ecm) @ invert(rectified.T_rect_lcam)
         """(4, 4) maps rect_lcam points into ecm."""
@@ -137,7 +147,8 @@ class Reprojector:
             raise ValueError(f"disparity has shape {disparity.shape}, expected {self.shape} (h, w)")
         if mask.shape != self.shape:
             raise ValueError(f"mask has shape {mask.shape}, expected {self.shape} (h, w)")
-        depth = disparity_to_depth(disparity, self.rectified.focal_px, self.rectified.baseline_m)
+        depth = disparity_to_depth(disparity, self.rectified.focal_px, self.rectified.baseline_m,
+                                   doffs_px=self.doffs_px)
         idx = np.flatnonzero(mask.astype(bool, copy=False))   # masked pixels, raster order
         n_mask = int(idx.size)
         z = depth.reshape(-1)[idx]

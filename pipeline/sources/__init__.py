@@ -6,7 +6,11 @@ A source is an iterable of ``StereoFrame`` with these attributes:
 ``fps`` (nominal frame rate) and ``num_frames`` (None for live sources).
 
 Specs understood by ``open_source``: ``sim`` (the built-in phantom), ``dataset:DIR`` (a ``safear sim export``
-folder), ``rosbag:PATH`` and ``rosbridge:ws://HOST:PORT`` (real dVRK input, docs/ros.md).
+folder), ``frames:DIR[?fps=N]`` (a folder of ``left/`` and ``right/`` images, optional timestamps, kinematics
+and calibration: ``pipeline/sources/frames.py``), ``video:LEFT,RIGHT`` or ``video:FILE?layout=side-by-side|
+top-bottom`` (stereo video: ``pipeline/sources/video.py``), ``rosbag:PATH`` and ``rosbridge:ws://HOST:PORT``
+(real dVRK input, docs/ros.md). Frames and video need a calibration file unless the folder holds
+``calibration.json`` (docs/run.md, "Recorded images and video").
 """
 
 from __future__ import annotations
@@ -53,6 +57,15 @@ def open_source(
         if not Path(arg).is_dir():
             raise SourceError(f"dataset folder not found: {arg}")
         return DatasetSource(arg, frames=frames, realtime=realtime) if _accepts(DatasetSource, "frames") else DatasetSource(arg)
+    if kind == "frames":
+        from pipeline.sources.frames import FramesSource
+
+        folder, fps = _frames_spec(arg)
+        return FramesSource(folder, frames=frames, realtime=realtime, fps=fps)
+    if kind == "video":
+        from pipeline.sources.video import VideoSource
+
+        return VideoSource(arg, frames=frames, realtime=realtime)
     if kind == "rosbag":
         try:
             from pipeline.sources.rosbag import open_rosbag
@@ -65,7 +78,27 @@ def open_source(
         except ImportError as exc:  # pragma: no cover
             raise SourceError(f"rosbridge source unavailable: {exc}") from exc
         return open_rosbridge(arg, cfg)
-    raise SourceError(f"unknown source {spec!r}: expected sim, dataset:DIR, rosbag:PATH or rosbridge:ws://HOST:PORT")
+    raise SourceError(f"unknown source {spec!r}: expected sim, dataset:DIR, frames:DIR, video:LEFT,RIGHT, "
+                      "video:FILE?layout=side-by-side|top-bottom, rosbag:PATH or rosbridge:ws://HOST:PORT")
+
+
+def _frames_spec(arg: str) -> tuple[str, float | None]:
+    """``DIR[?fps=N]`` -> (DIR, fps or None)."""
+    if not arg:
+        raise SourceError("frames source needs a folder: frames:DIR")
+    folder, sep, query = arg.rpartition("?")
+    if not sep or "=" not in query:
+        return arg, None
+    fps = None
+    for item in query.split("&"):
+        key, _, value = item.partition("=")
+        if key != "fps":
+            raise SourceError(f"frames source: unknown option {item!r} (known: fps=N)")
+        try:
+            fps = float(value)
+        except ValueError as exc:
+            raise SourceError(f"frames source: fps must be a number, got {value!r}") from exc
+    return folder, fps
 
 
 PROCESS_KINDS = ("sim",)
@@ -105,7 +138,8 @@ def resolve_calibration(
     else:
         calib = getattr(source, "calibration", None)
         if calib is None:
-            raise SourceError("no calibration: the source carries none, set [camera] calibration = FILE")
+            raise SourceError("no calibration: the source carries none; pass --calibration FILE or set "
+                              "[camera] calibration = FILE")
     if matrix_overrides:
         calib = _apply_matrix_overrides(calib, matrix_overrides)
     return calib
