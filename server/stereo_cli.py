@@ -4,7 +4,15 @@
     safear stereo eval --data SERV-CT/ [--reference CT|RGB] [--noc]  SERV-CT in its published layout
     safear stereo eval --data sim_export/ [--frames N --stride S]    a ``safear sim export`` folder
     safear stereo eval --left L.png --right R.png --gt disp.pfm [--gt-scale S] [--gt-invalid V]
+    safear stereo eval --left L.png --right R.png [--mask M.png] [--calibration F]   no ground truth
+    safear stereo eval --source frames:DIR [--mask MASK_DIR] [--calibration F]      no ground truth, per pair
     ... [--method bm --method sgbm ...] [--json] [--results FILE] [--num-disparities N]
+
+Without ground truth (``--left/--right`` without ``--gt``, or ``--source frames:DIR``) it prints, per method,
+``density``, ``mask_density`` (inside the mask), ``photometric_l1`` (left vs the right image warped by the
+disparity, over valid pixels), ``photometric_l1_unwarped`` (the unwarped pair, same pixels) and
+``ms_per_frame``, per pair and as a summary; pairs are matched at the working size (``--width``, or through
+the calibration's ``Rectifier``) with the runner's search range (``[disparity] range``).
 
 Methods default to all: ``bm``, ``sgbm``, ``sgbm_wls`` (``[disparity]`` settings of the config, search range
 from the data unless ``--num-disparities``). ``--json`` prints ``{method: {epe_px, bad2_all, density,
@@ -85,6 +93,139 @@ def _samples(args: argparse.Namespace) -> tuple[Iterable, int | None, str]:
     raise ds.StereoDataError(f"{data}: neither a SERV-CT folder nor a simulator export (dataset.json)")
 
 
+def _read_mask(path: Path, size: tuple[int, int]):
+    """A mask image (non-zero = inside) resized (nearest) to ``size`` (w, h) -> (h, w) bool."""
+    import cv2
+
+    from pipeline.stereo.datasets import StereoDataError
+
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise StereoDataError(f"{path}: mask cannot be read")
+    if (m.shape[1], m.shape[0]) != tuple(size):
+        m = cv2.resize(m, tuple(size), interpolation=cv2.INTER_NEAREST)
+    return m > 0
+
+
+def _no_truth_samples(args: argparse.Namespace, cfg) -> tuple[Iterable, int | None, str]:
+    """PairSamples at the working size: through the calibration's Rectifier when there is one (its doffs then
+    clamps the search range), else resized to ``--width`` (treated as rectified)."""
+    import logging
+
+    import cv2
+
+    from pipeline.geometry.calibration import CalibrationError, StereoCalibration
+    from pipeline.perception.preprocess import Rectifier
+    from pipeline.stereo.datasets import StereoDataError, read_image
+    from pipeline.stereo.evaluate import PairSample
+
+    calib = None
+    if args.calibration is not None:
+        try:
+            calib = StereoCalibration.load(args.calibration)
+        except CalibrationError as exc:
+            raise StereoDataError(str(exc)) from exc
+    if args.source:
+        from pipeline.sources import SourceError
+        from pipeline.sources.frames import IMAGE_SUFFIXES, FramesSource
+
+        kind, _, folder = args.source.partition(":")
+        if kind != "frames" or not folder:
+            raise StereoDataError(f"--source {args.source!r}: stereo eval reads frames:DIR")
+        try:
+            src = FramesSource(folder, frames=args.frames)
+        except SourceError as exc:
+            raise StereoDataError(str(exc)) from exc
+        calib = calib or src.calibration
+        names = src.stems[: src.num_frames]
+        masks = {}
+        if args.mask is not None:
+            if not args.mask.is_dir():
+                raise StereoDataError(f"--mask {args.mask}: with --source give a folder of masks named like the pairs")
+            for p in args.mask.iterdir():
+                if p.suffix.lower() in IMAGE_SUFFIXES:
+                    masks[p.stem] = p
+        pairs = ((name, lambda i=i: src.frame(i)) for i, name in enumerate(names))
+        total, what = len(names), f"frames {folder} ({len(names)} pairs)"
+    else:
+        if args.left is None or args.right is None:
+            raise StereoDataError("without ground truth give --left and --right (or --source frames:DIR)")
+        L, R = read_image(args.left), read_image(args.right)
+        if L.shape != R.shape:
+            raise StereoDataError(f"{args.left} {L.shape[:2]} and {args.right} {R.shape[:2]} differ in size")
+        from pipeline.types import StereoFrame
+
+        masks = {Path(args.left).stem: args.mask} if args.mask is not None else {}
+        pairs = iter([(Path(args.left).stem, lambda: StereoFrame(0, 0.0, L, R, None, None))])
+        total, what = 1, f"pair {args.left}"
+    rect = Rectifier.from_config(calib, cfg.camera) if calib is not None else None
+    width = cfg.camera.work_width if args.width is None else int(args.width)
+
+    def gen():
+        for name, load in pairs:
+            fr = load()
+            if fr.left is None or fr.right is None or fr.left.shape != fr.right.shape:
+                logging.getLogger(__name__).warning("stereo eval: pair %s unreadable or mismatched; skipped", name)
+                continue
+            if rect is not None:
+                left, right = rect(fr.left, fr.right)
+                doffs = rect.rectified.doffs_px
+            else:
+                left, right, doffs = fr.left, fr.right, None
+                if 0 < width < left.shape[1]:
+                    size = (width, int(round(left.shape[0] * width / left.shape[1])))
+                    left, right = (cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (left, right))
+            mask = _read_mask(masks[name], (left.shape[1], left.shape[0])) if name in masks else None
+            yield PairSample(name=name, left=left, right=right, mask=mask, doffs_px=doffs)
+
+    how = (f"rectified by {args.calibration or 'calibration.json'} to {rect.work_size[0]}x{rect.work_size[1]}"
+           if rect is not None else (f"resized to width {width}" if width > 0 else "as given"))
+    return gen(), total, f"{what}, {how}, no ground truth"
+
+
+def _range_factory(base, weights: Path | None, threads: int | None):
+    """(method, SearchRange) -> estimator, through ``_factory`` with the range's signed minimum."""
+    def build(method: str, sr):
+        return _factory(base.model_copy(update={"min_disparity": int(sr.min_disparity)}), weights, threads)(
+            method, sr.num_disparities)
+
+    return build
+
+
+def cmd_stereo_eval_no_truth(args: argparse.Namespace, methods: list[str]) -> int:
+    from pipeline.config import load_config
+    from pipeline.perception.disparity import SearchRange
+    from pipeline.stereo.datasets import StereoDataError
+    from pipeline.stereo.evaluate import evaluate_without_truth, format_no_truth, summarise_without_truth
+
+    cfg = load_config(args.config)
+    dc = cfg.disparity
+    search = None
+    if args.num_disparities is not None or args.min_disparity is not None:
+        search = SearchRange(int(dc.min_disparity if args.min_disparity is None else args.min_disparity),
+                             int(args.num_disparities or dc.num_disparities), "fixed (command line)")
+    try:
+        samples, total, what = _no_truth_samples(args, cfg)
+        rows = evaluate_without_truth(samples, methods, _range_factory(dc, args.weights, args.threads), dc,
+                                      search=search, total=total, repeat=args.repeat, progress=not args.quiet)
+    except StereoDataError as exc:
+        print(f"safear stereo eval: {exc}", file=sys.stderr)
+        return 2
+    if not rows:
+        print(f"safear stereo eval: no readable pair in {what}", file=sys.stderr)
+        return 2
+    summary = summarise_without_truth(rows)
+    result = {"data": what, "pairs": rows, "methods": summary}
+    if args.results:
+        args.results.parent.mkdir(parents=True, exist_ok=True)
+        args.results.write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(format_no_truth(rows, summary, title=f"Stereo evaluation without ground truth: {what}"))
+    return 0
+
+
 def cmd_stereo_eval(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.stereo.datasets import StereoDataError
@@ -104,6 +245,12 @@ def cmd_stereo_eval(args: argparse.Namespace) -> int:
     if args.repeat < 1 or args.stride < 1 or args.start < 0 or (args.frames is not None and args.frames < 1):
         print("safear stereo eval: --repeat, --stride and --frames must be >= 1, --start >= 0", file=sys.stderr)
         return 2
+    if args.source or (args.left and args.right and not args.gt and not args.data and not args.builtin):
+        if args.data or args.builtin or args.gt or (args.source and (args.left or args.right)):
+            print("safear stereo eval: --source / --left --right without --gt exclude --data, --builtin, --gt",
+                  file=sys.stderr)
+            return 2
+        return cmd_stereo_eval_no_truth(args, methods)
     cfg = load_config(args.config)
     try:
         samples, total, what = _samples(args)
@@ -150,7 +297,22 @@ def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--builtin", choices=["motorcycle"], default=None, help="built-in pair (scikit-image)")
     src.add_argument("--left", type=Path, default=None, help="rectified left image")
     src.add_argument("--right", type=Path, default=None, help="rectified right image")
-    src.add_argument("--gt", type=Path, default=None, help="ground-truth disparity (PNG/TIFF/PFM/NPY)")
+    src.add_argument("--gt", type=Path, default=None,
+                     help="ground-truth disparity (PNG/TIFF/PFM/NPY); without it --left/--right are scored "
+                          "without truth (density, photometric L1)")
+    src.add_argument("--source", default=None, metavar="frames:DIR",
+                     help="a frames folder (left/, right/; docs/run.md), scored without truth, per pair")
+    p.add_argument("--mask", type=Path, default=None,
+                   help="no-truth mode: region for mask_density (an image; with --source a folder of images "
+                        "named like the pairs), resized nearest (default: none)")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="no-truth mode: rectify through this calibration (default: DIR/calibration.json if "
+                        "present, else the images are taken as rectified)")
+    p.add_argument("--width", type=int, default=None,
+                   help="no-truth mode without calibration: resize the pair to this width before matching "
+                        "(default: [camera] work_width; 0 = as given)")
+    p.add_argument("--min-disparity", type=int, default=None,
+                   help="fix the search range's (signed) minimum, px (default: [disparity] range, auto)")
     p.add_argument("--gt-scale", type=float, default=1.0, help="stored GT value / disparity px (256 for 16-bit PNG)")
     p.add_argument("--gt-invalid", type=float, default=None,
                    help="stored GT value meaning 'no truth' (default 0 for integer files; non-finite always)")
@@ -165,7 +327,8 @@ def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", action="append", default=None, metavar="NAME",
                    help=f"method to score (repeatable; default all: {', '.join(available_methods())})")
     p.add_argument("--num-disparities", type=int, default=None,
-                   help="search range for every pair, px (multiple of 16); default from the data")
+                   help="search range for every pair, px (multiple of 16); default from the data (with ground "
+                        "truth) or [disparity] range (auto: feature matches per pair)")
     p.add_argument("--weights", type=Path, default=None, help="sgbm_net checkpoint (default: the committed one)")
     p.add_argument("--threads", type=int, default=1, help="torch threads for sgbm_net (default 1)")
     p.add_argument("--repeat", type=int, default=1, help="time each method this many times per pair (median)")

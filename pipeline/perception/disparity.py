@@ -98,6 +98,14 @@ class DisparityConfig(BaseModel):
     Measured on motorcycle: thresholding at 50 drops density 0.91 -> 0.78 and raises bad-2 15.6 -> 25 %
     (missing counted wrong) while EPE on the kept pixels falls 1.3 -> 0.7 px."""
 
+    pad_borders: Literal["auto", "on", "off"] = "auto"
+    """Match up to the image borders: OpenCV leaves the leftmost max(maxD, 0) and rightmost max(-minD, 0)
+    columns invalid (the whole search range does not fit there), though most of those pixels have their
+    match in the other image. "on" pads both images by those columns (replicated edge) before matching;
+    "auto" does so when the search range reaches negative disparities (already-rectified input with a
+    principal-point offset, where both borders would be lost: on the shared in-vivo pairs they held up to
+    half of the artery's pixels), and keeps OpenCV's borders for zero-disparity rectification (the
+    simulator's figures); "off" never pads."""
     range_features: Literal["orb", "sift"] = "orb"
     """Feature detector of the "auto" range: ORB (binary, fast: about 10-30 ms at 640x480) or SIFT."""
     range_percentile: float = 2.0
@@ -355,6 +363,30 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
+def _border_pad(cfg: DisparityConfig) -> tuple[int, int]:
+    """(left, right) columns to pad before matching (``pad_borders``): OpenCV leaves the ``max(maxD, 0)``
+    leftmost and ``max(-minD, 0)`` rightmost columns invalid because the whole search range does not fit
+    there, though most of those pixels have their match inside the other image."""
+    on = cfg.pad_borders == "on" or (cfg.pad_borders == "auto" and cfg.min_disparity < 0)
+    if not on:
+        return 0, 0
+    return max(cfg.min_disparity + cfg.num_disparities - 1, 0), max(-cfg.min_disparity, 0)
+
+
+def _compute(matcher, first: np.ndarray, second: np.ndarray, cfg: DisparityConfig, *,
+             pad: tuple[int, int] | None = None) -> np.ndarray:
+    """``matcher.compute(first, second)`` with both images padded by ``_border_pad`` columns (replicated
+    edge: a candidate outside the image matches a smeared column badly and loses to the true one inside),
+    cropped back to the input's columns. int16 16x fixed point, as OpenCV returns it."""
+    pl, pr = _border_pad(cfg) if pad is None else pad
+    if pl == 0 and pr == 0:
+        return matcher.compute(first, second)
+    w = first.shape[1]
+    a = cv2.copyMakeBorder(first, 0, 0, pl, pr, cv2.BORDER_REPLICATE)
+    b = cv2.copyMakeBorder(second, 0, 0, pl, pr, cv2.BORDER_REPLICATE)
+    return np.ascontiguousarray(matcher.compute(a, b)[:, pl: pl + w])
+
+
 def _sgbm(cfg: DisparityConfig, cn: int) -> cv2.StereoSGBM:
     bs = cfg.block_size
     return cv2.StereoSGBM_create(
@@ -389,9 +421,9 @@ class SgbmDisparity:
         """SGBM alone (no sub-pixel refinement): (h, w) float32 px, NaN invalid."""
         _check_pair(rect_left, rect_right)
         if self.cfg.use_colour:
-            raw = self.matcher.compute(rect_left, rect_right)
+            raw = _compute(self.matcher, rect_left, rect_right, self.cfg)
         else:
-            raw = self.matcher.compute(_grey(rect_left), _grey(rect_right))
+            raw = _compute(self.matcher, _grey(rect_left), _grey(rect_right), self.cfg)
         return fixed_to_disparity(raw, min_disparity=self.cfg.min_disparity)
 
     def refine(self, disparity: np.ndarray, rect_left: np.ndarray, rect_right: np.ndarray,
@@ -428,7 +460,7 @@ class BmDisparity:
 
     def __call__(self, rect_left: np.ndarray, rect_right: np.ndarray) -> np.ndarray:
         _check_pair(rect_left, rect_right)
-        raw = self.matcher.compute(_grey(rect_left), _grey(rect_right))
+        raw = _compute(self.matcher, _grey(rect_left), _grey(rect_right), self.cfg)
         return fixed_to_disparity(raw, min_disparity=self.cfg.min_disparity)
 
 
@@ -450,8 +482,9 @@ class SgbmWlsDisparity:
         _check_pair(rect_left, rect_right)
         grey_l, grey_r = _grey(rect_left), _grey(rect_right)
         left, right = (rect_left, rect_right) if self.cfg.use_colour else (grey_l, grey_r)
-        raw_l = self.left_matcher.compute(left, right)
-        raw_r = self.right_matcher.compute(right, left)
+        pad = max(_border_pad(self.cfg))  # the right view's borders are the mirror image of the left's
+        raw_l = _compute(self.left_matcher, left, right, self.cfg)
+        raw_r = _compute(self.right_matcher, right, left, self.cfg, pad=(pad, pad))
         md = self.cfg.min_disparity
         d = fixed_to_disparity(raw_l, min_disparity=md)
         if self.cfg.subpixel_refine:

@@ -132,7 +132,8 @@ def _read_table(path: Path):
     import pandas as pd
 
     try:
-        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path)
+        # Stems stay text: "000123" must not become the number 123.
+        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, dtype={"stem": str})
     except Exception as exc:  # pandas / pyarrow raise many types for bad files
         raise FramesError(f"{path}: cannot be read: {exc}") from exc
 

@@ -12,6 +12,13 @@ Per frame and method (``pipeline/evaluation/metrics.py`` does the scoring):
 
 ``summarise`` gives mean and std over frames (as the paper's Table I: mean +- std over the 16 SERV-CT pairs);
 ``format_table`` prints it.
+
+Without ground truth (a lab's own recording), ``evaluate_without_truth`` measures per pair and method what
+needs none (``no_truth_figures``): ``density``, ``mask_density`` (inside a region of interest such as the
+vessel mask), ``photometric_l1`` (mean absolute grey-level difference between the left image and the right
+image warped by the disparity, over the valid pixels; ``photometric_l1_unwarped`` is the same for the
+unwarped right image over the same pixels: a map that explains the pair scores well below it) and
+``ms_per_frame``; the search range is the runner's (``[disparity] range``, "auto": estimated per pair).
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from pipeline.evaluation.metrics import DepthMetric, DisparityMetric, ScalarMetric
-from pipeline.perception.disparity import DisparityConfig, DisparityEstimator, make_disparity
+from pipeline.perception.disparity import DisparityConfig, DisparityEstimator, SearchRange, make_disparity
 from pipeline.stereo.datasets import StereoSample
 
 CLASSICAL_METHODS = ("bm", "sgbm", "sgbm_wls")
@@ -198,6 +205,214 @@ def format_table(summary: Mapping[str, dict], *, title: str = "", vessel: bool =
 def _block(summary: Mapping[str, dict], cols, with_std: bool, first: str) -> list[str]:
     header = [first] + [h for h, _, _ in cols]
     rows = [[m] + [_cell(r, k, d, with_std) for _, k, d in cols] for m, r in summary.items()]
+    widths = [max(len(str(x[i])) for x in [header] + rows) for i in range(len(header))]
+    fmt = lambda cells: "  ".join(str(c).rjust(w) if i else str(c).ljust(w)  # noqa: E731
+                                  for i, (c, w) in enumerate(zip(cells, widths)))
+    return [fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in rows]
+
+
+# ------------------------------------------------------------------------------------ without ground truth
+def photometric_l1(left_grey: np.ndarray, right_grey: np.ndarray, disparity_px: np.ndarray) -> tuple[float, float, int]:
+    """How well a disparity map explains the pair, without truth.
+
+    The right image is warped onto the left one by the disparity (left pixel (u, v) takes the right image at
+    (u - d, v), bilinear) and compared with the left image.
+
+    Args:
+        left_grey, right_grey: (h, w) uint8 rectified grey images.
+        disparity_px: (h, w) float px, NaN invalid.
+    Returns:
+        (warped L1, unwarped L1, pixels): mean absolute grey-level difference (0..255) between the left image
+        and the warped right image over the valid pixels (finite disparity, ``u - d`` inside the right image),
+        the same for the unwarped right image over the same pixels (the reference a useless map scores), and
+        the number of those pixels. NaN, NaN, 0 when there are none.
+    """
+    d = np.asarray(disparity_px, np.float32)
+    h, w = d.shape
+    if left_grey.shape != (h, w) or right_grey.shape != (h, w):
+        raise ValueError(f"photometric_l1: images {left_grey.shape}/{right_grey.shape} and disparity {d.shape} differ")
+    u = np.arange(w, dtype=np.float32)[None, :] - d
+    valid = np.isfinite(u) & (u >= 0) & (u <= w - 1)
+    n = int(valid.sum())
+    if n == 0:
+        return float("nan"), float("nan"), 0
+    map_x = np.where(valid, u, np.float32(-1)).astype(np.float32)
+    map_y = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).astype(np.float32)
+    import cv2
+
+    warped = cv2.remap(right_grey, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    L = left_grey.astype(np.float32)
+    l1 = float(np.abs(L - warped.astype(np.float32))[valid].mean())
+    l1_unwarped = float(np.abs(L - right_grey.astype(np.float32))[valid].mean())
+    return l1, l1_unwarped, n
+
+
+def no_truth_figures(left: np.ndarray, right: np.ndarray, disparity_px: np.ndarray,
+                     mask: np.ndarray | None = None) -> dict[str, float]:
+    """The figures that need no ground truth, for one estimate on one pair.
+
+    Args:
+        left, right: (h, w, 3) uint8 BGR (or (h, w) grey) rectified pair.
+        disparity_px: (h, w) float32 px, NaN invalid.
+        mask: optional (h, w) bool region of interest (the vessel).
+    Returns:
+        ``density`` (fraction of pixels with a disparity), ``mask_density`` (the same inside ``mask``; NaN
+        without one or for an empty mask), ``photometric_l1`` and ``photometric_l1_unwarped``
+        (``photometric_l1``, grey levels), ``mask_photometric_l1`` (warped L1 inside the mask).
+    """
+    import cv2
+
+    grey = [im if im.ndim == 2 else cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) for im in (left, right)]
+    d = np.asarray(disparity_px, np.float32)
+    ok = np.isfinite(d)
+    l1, l1_ref, _ = photometric_l1(grey[0], grey[1], d)
+    out = {"density": float(ok.mean()), "mask_density": float("nan"), "photometric_l1": l1,
+           "photometric_l1_unwarped": l1_ref, "mask_photometric_l1": float("nan")}
+    if mask is not None:
+        m = np.asarray(mask, bool)
+        if m.shape != d.shape:
+            raise ValueError(f"mask {m.shape} and disparity {d.shape} differ in shape")
+        if m.any():
+            out["mask_density"] = float(ok[m].mean())
+            out["mask_photometric_l1"] = photometric_l1(grey[0], grey[1], np.where(m, d, np.nan))[0]
+    return out
+
+
+@dataclass
+class PairSample:
+    """A rectified pair without ground truth (``safear stereo eval --left/--right`` or ``--source``)."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    """(h, w, 3) uint8 BGR rectified pair."""
+    mask: np.ndarray | None = None
+    """(h, w) bool region of interest (``mask_density``), or None."""
+    doffs_px: float | None = None
+    """cx_right - cx_left, px, when a calibration is known (clamps the estimated search range)."""
+
+
+RangeFactory = Callable[[str, SearchRange], DisparityEstimator]
+"""(method name, search range) -> a built estimator."""
+
+NO_TRUTH_KEYS = ("density", "mask_density", "photometric_l1", "photometric_l1_unwarped", "mask_photometric_l1",
+                 "ms_per_frame")
+
+
+def evaluate_without_truth(
+    samples: Iterable[PairSample],
+    methods: Sequence[str],
+    factory: RangeFactory,
+    cfg: DisparityConfig,
+    *,
+    search: SearchRange | None = None,
+    total: int | None = None,
+    repeat: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every method on every pair and measure what needs no truth (``no_truth_figures``, time).
+
+    Args:
+        samples: the pairs.
+        methods: method names ``factory`` knows.
+        factory: builds an estimator per (method, search range); built once per distinct range.
+        cfg: the ``[disparity]`` settings: its ``range`` ("auto": ``estimate_search_range`` per pair, as the
+            runner does at start) and fixed range.
+        search: force this search range for every pair (None: from ``cfg``).
+        repeat: time each call this many times (median).
+    Returns:
+        One row per pair: ``{"pair", "search": {min_disparity, num_disparities, source, matches, measured},
+        "range_ms", "methods": {method: figures + ms_per_frame}}``.
+    """
+    from tqdm import tqdm
+
+    from pipeline.perception.disparity import estimate_search_range
+
+    if not methods:
+        raise ValueError("no stereo method to evaluate")
+    built: dict[tuple, DisparityEstimator] = {}
+    rows: list[dict] = []
+    bar = tqdm(total=total, disable=not progress, desc="stereo eval", unit="pair")
+    try:
+        for s in samples:
+            t0 = time.perf_counter()
+            sr = search if search is not None else estimate_search_range(s.left, s.right, cfg, doffs_px=s.doffs_px)
+            range_ms = (time.perf_counter() - t0) * 1e3
+            row = {"pair": s.name, "range_ms": range_ms, "methods": {},
+                   "search": {"min_disparity": sr.min_disparity, "num_disparities": sr.num_disparities,
+                              "source": sr.source, "matches": sr.matches,
+                              "measured": None if sr.measured is None else list(sr.measured)}}
+            for m in methods:
+                bar.set_postfix_str(f"{s.name} {m}", refresh=False)
+                key = (m, sr.min_disparity, sr.num_disparities)
+                if key not in built:
+                    built[key] = factory(m, sr)
+                    built[key](s.left, s.right)  # warm-up
+                times = []
+                for _ in range(max(1, int(repeat))):
+                    t0 = time.perf_counter()
+                    d = built[key](s.left, s.right)
+                    times.append((time.perf_counter() - t0) * 1e3)
+                fig = no_truth_figures(s.left, s.right, d, s.mask)
+                fig["ms_per_frame"] = float(np.median(times))
+                row["methods"][m] = fig
+            rows.append(row)
+            bar.update(1)
+    finally:
+        bar.close()
+    return rows
+
+
+def summarise_without_truth(rows: Sequence[dict]) -> dict[str, dict]:
+    """method -> mean of each ``NO_TRUTH_KEYS`` figure over pairs (NaN-aware; None when never measured), plus
+    ``mask_density_min`` (the worst pair) and ``frames``."""
+    out: dict[str, dict] = {}
+    methods = list(dict.fromkeys(m for r in rows for m in r["methods"]))
+    for m in methods:
+        figs = [r["methods"][m] for r in rows if m in r["methods"]]
+        row: dict = {"frames": len(figs)}
+        for k in NO_TRUTH_KEYS:
+            v = np.array([f[k] for f in figs], np.float64)
+            row[k] = _clean(float(np.nanmean(v))) if np.isfinite(v).any() else None
+        md = np.array([f["mask_density"] for f in figs], np.float64)
+        row["mask_density_min"] = _clean(float(np.nanmin(md))) if np.isfinite(md).any() else None
+        out[m] = row
+    return out
+
+
+def format_no_truth(rows: Sequence[dict], summary: Mapping[str, dict], *, title: str = "") -> str:
+    """Per-pair rows (when there are several) and the per-method summary as text tables."""
+    def num(v, digits):
+        return "-" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+    lines = [title] if title else []
+    header = ["pair", "method", "search px", "density", "mask_density", "photometric_l1", "l1_unwarped", "ms"]
+    body = []
+    if len(rows) > 1:
+        for r in rows:
+            sr = r["search"]
+            rng = f"{sr['min_disparity']}..{sr['min_disparity'] + sr['num_disparities'] - 1}"
+            for m, f in r["methods"].items():
+                body.append([r["pair"], m, rng, num(f["density"], 3), num(f["mask_density"], 3),
+                             num(f["photometric_l1"], 2), num(f["photometric_l1_unwarped"], 2),
+                             num(f["ms_per_frame"], 1)])
+    elif rows:
+        sr = rows[0]["search"]
+        lines.append(f"search range {sr['min_disparity']}..{sr['min_disparity'] + sr['num_disparities'] - 1} px "
+                     f"({sr['source']}" + (f"; {sr['matches']} matches span {sr['measured'][0]:.1f}.."
+                                           f"{sr['measured'][1]:.1f} px)" if sr["measured"] else ")"))
+    if body:
+        lines += _text_table(header, body) + [""]
+    sh = ["method", "pairs", "density", "mask_density", "mask_density_min", "photometric_l1", "l1_unwarped",
+          "ms_per_frame"]
+    sb = [[m, str(s["frames"]), num(s["density"], 3), num(s["mask_density"], 3), num(s["mask_density_min"], 3),
+           num(s["photometric_l1"], 2), num(s["photometric_l1_unwarped"], 2), num(s["ms_per_frame"], 1)]
+          for m, s in summary.items()]
+    lines += (["Summary (mean over pairs):"] if body else []) + _text_table(sh, sb)
+    return "\n".join(lines)
+
+
+def _text_table(header: list[str], rows: list[list[str]]) -> list[str]:
     widths = [max(len(str(x[i])) for x in [header] + rows) for i in range(len(header))]
     fmt = lambda cells: "  ".join(str(c).rjust(w) if i else str(c).ljust(w)  # noqa: E731
                                   for i, (c, w) in enumerate(zip(cells, widths)))

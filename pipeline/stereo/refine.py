@@ -83,7 +83,9 @@ def sgbm_base(sgbm: SgbmDisparity, left: np.ndarray, right: np.ndarray) -> np.nd
     border and in textureless far regions: infinitely far, never the answer in a bounded scene) counts as a
     hole, so that neither the fill nor the smoothing spreads it (it made single pixels 20 m deep)."""
     d0 = sgbm(left, right)
-    d0[d0 <= 0] = np.nan
+    # Signed search ranges (already-rectified input, d > -doffs): the range's lowest value plays that role.
+    floor = min(0, int(sgbm.cfg.min_disparity))
+    d0[d0 <= floor] = np.nan
     return d0
 
 
