@@ -109,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="start the live console (perception loop + web server)")
     _add_config(p)
-    p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
+    p.add_argument("--source", default="sim", help="sim | dataset:DIR | frames:DIR | video:LEFT,RIGHT | "
+                   "video:FILE?layout=side-by-side|top-bottom | rosbag:PATH | rosbridge:ws://HOST:PORT (default sim)")
     p.add_argument("--host", default=None, help="bind address (default from config: 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default from config: 8000)")
     _add_source_overrides(p)
@@ -118,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the pipeline headless and write videos, frames.parquet and summary.json")
     _add_config(p)
     _add_source_overrides(p)
-    p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT")
+    p.add_argument("--source", default="sim", help="sim | dataset:DIR | frames:DIR | video:LEFT,RIGHT | "
+                   "video:FILE?layout=side-by-side|top-bottom | rosbag:PATH | rosbridge:ws://HOST:PORT (default sim)")
     p.add_argument("--frames", type=int, default=300)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--scale", type=float, default=None, help="simulator render scale of the native size")

@@ -84,7 +84,8 @@ def sgbm_base(sgbm: SgbmDisparity, left: np.ndarray, right: np.ndarray) -> np.nd
     hole, so that neither the fill nor the smoothing spreads it (it made single pixels 20 m deep)."""
     d0 = sgbm(left, right)
     # Signed search ranges (already-rectified input, d > -doffs): the range's lowest value plays that role.
-    floor = min(0, int(sgbm.cfg.min_disparity))
+    cfg = getattr(sgbm, "cfg", None)
+    floor = min(0, int(cfg.min_disparity)) if cfg is not None else 0
     d0[d0 <= floor] = np.nan
     return d0
 
