@@ -161,3 +161,45 @@ class TestSignedDisparity:
         assert np.isfinite(off[edge]).mean() < 0.01
         good = np.isfinite(pad) & (np.abs(pad - moto["gt"]) < 2)
         assert good[edge].mean() > 0.4  # measured 0.49 (the whole image: about 0.8)
+
+
+def test_working_size_keeps_the_native_aspect():
+    from pipeline.perception.preprocess import working_size
+
+    assert working_size((1920, 1080), (640, 360)) == (640, 360)
+    assert working_size((1280, 960), (640, 360)) == (640, 480)
+    assert working_size((741, 500), (640, 360)) == (640, 432)
+
+
+def test_vessel_window_reaches_right_for_negative_disparities():
+    from pipeline.perception.disparity import vessel_window
+
+    m = np.zeros((50, 200), bool)
+    m[10:20, 100:120] = True
+    rows, cols = vessel_window(m, margin=4, search=48 - 32, min_disparity=-32)
+    assert (cols.start, cols.stop) == (100 - 4 - 16, 120 + 4 + 32)
+    assert (rows.start, rows.stop) == (6, 24)
+
+
+def test_runner_estimates_the_range_at_start_and_on_reregister(moto):
+    """The pipeline on offset-rectified input: frame 0 estimates a signed range (in its messages), later frames
+    keep it, a re-register request estimates again."""
+    from pipeline.config import load_config
+    from pipeline.runner import Pipeline
+    from pipeline.types import StereoFrame
+
+    cfg = load_config(None, {"segmentation": {"method": "colour"}, "disparity": {"region": "frame"}})
+    frame = StereoFrame(seq=0, stamp_s=0.0, left=moto["left"], right=moto["right"], psm1=None, psm2=None)
+    with Pipeline(cfg, moto["calib"], None, render=False) as pipe:
+        r0 = pipe(frame)
+        assert pipe.rectified.size == (640, 432)
+        sr = pipe.search_range
+        assert sr.source == "auto" and sr.min_disparity < 0
+        assert any(m.startswith("disparity search") for m in r0.messages), r0.messages
+        r1 = pipe(frame)
+        assert not any(m.startswith("disparity search") for m in r1.messages)
+        pipe.request_global_registration()
+        r2 = pipe(frame)
+        assert any(m.startswith("disparity search") for m in r2.messages)
+    d = r0.disparity_px
+    assert np.isfinite(d).mean() > 0.7 and np.nanmin(d) < -10
