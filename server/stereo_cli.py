@@ -301,7 +301,7 @@ def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
                      help="ground-truth disparity (PNG/TIFF/PFM/NPY); without it --left/--right are scored "
                           "without truth (density, photometric L1)")
     src.add_argument("--source", default=None, metavar="frames:DIR",
-                     help="a frames folder (left/, right/; docs/run.md), scored without truth, per pair")
+                     help="a frames folder (left/, right/; docs/run.md), scored without truth, per pair (default: none)")
     p.add_argument("--mask", type=Path, default=None,
                    help="no-truth mode: region for mask_density (an image; with --source a folder of images "
                         "named like the pairs), resized nearest (default: none)")
