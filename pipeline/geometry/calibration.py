@@ -168,7 +168,9 @@ class StereoCalibration:
             "rectification": {
                 "R1": rect.T_rect_lcam[:3, :3].tolist(), "R2": rect.T_rect_rcam[:3, :3].tolist(),
                 "P1": rect.P1.tolist(), "P2": rect.P2.tolist(),
-                "note": "derived from the fields above with cv2.stereoRectify (CALIB_ZERO_DISPARITY, alpha 0); informative",
+                "note": ("already rectified (no distortion or rotation): kept as is, depth f b / (d + doffs), "
+                         "doffs = P2[0,2] - P1[0,2]; informative" if self.is_rectified else
+                         "derived from the fields above with cv2.stereoRectify (CALIB_ZERO_DISPARITY, alpha 0); informative"),
             },
             "T_lcam_ecm": self.T_lcam_ecm.tolist(),
             "T_psm2_psm1": self.T_psm2_psm1.tolist(),

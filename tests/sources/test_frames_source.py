@@ -169,3 +169,38 @@ def test_run_headless_over_frames(tmp_path):
     rows = pd.read_parquet(tmp_path / "out" / "frames.parquet")
     assert rows["psm1_distance_m"].isna().all() and rows["status"].str.contains("PSM1_KINEMATICS_MISSING").all()
     assert (tmp_path / "out" / "overlay_left.mp4").stat().st_size > 0
+
+
+REPO = Path(__file__).resolve().parents[2]
+INVIVO = REPO.parent / "shared" / "data" / "dvrk-invivo"
+XML = REPO.parent / "shared" / "data" / "dvrk-calibration" / "CalibrationParameters.xml"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (INVIVO / "left").is_dir() or not XML.is_file(),
+                    reason="../shared/data/dvrk-invivo or dvrk-calibration absent")
+def test_run_on_the_shared_invivo_frames(tmp_path):
+    """Issue 14: ``safear run --source frames:../shared/data/dvrk-invivo --calibration F`` runs all 20 frames
+    with overlays, no stage error, distances NO DATA (no kinematics), a vessel cloud wherever a mask was found."""
+    import argparse
+
+    from pipeline.geometry.rectified import cmd_rectified
+    from server.run import run_headless
+
+    cal = tmp_path / "invivo.json"
+    args = argparse.Namespace(opencv_xml=XML, size=(1920, 1080), crop=(310, 20, 1280, 960), units="mm", alpha=-1.0,
+                              zero_disparity=False, frames=None, out=cal)
+    assert cmd_rectified(args) == 0
+    cfg = load_config(None, {"camera": {"calibration": str(cal)}})
+    summary = run_headless(cfg, source=f"frames:{INVIVO}", frames=None, out_dir=tmp_path / "out", progress=False)
+    assert summary["frames"] == 20
+    rows = pd.read_parquet(tmp_path / "out" / "frames.parquet")
+    assert not rows["status"].str.contains("STAGE_ERROR|FRAME_CORRUPT|LEFT_MISSING|RIGHT_MISSING").any()
+    assert rows["psm1_distance_m"].isna().all() and rows["psm2_distance_m"].isna().all()
+    segmented = ~rows["status"].str.contains("EMPTY_MASK")
+    assert (rows.loc[segmented, "vessel_points"] > 0).all()
+    assert rows["messages"][0].startswith("disparity search -32..")
+    for eye in ("left", "right"):
+        cap = cv2.VideoCapture(str(tmp_path / "out" / f"overlay_{eye}.mp4"))
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 20 and int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 640
+        cap.release()
