@@ -198,8 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=HelpFormatter)
     _add_config(p)
     p.add_argument("--source", default="sim",
-                   help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT (default: sim); one that "
-                        "cannot be opened ends the command")
+                   help="sim | dataset:DIR | frames:DIR | video:LEFT,RIGHT | video:FILE?layout=side-by-side|top-bottom | "
+                        "rosbag:PATH | rosbridge:ws://HOST:PORT (default: sim); one that cannot be opened "
+                        "ends the command")
     p.add_argument("--host", default=None, help="bind address (default: [server] host, 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port (default: [server] port, 8000)")
     p.add_argument("--ssl-certfile", type=Path, default=None,
@@ -217,8 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=HelpFormatter)
     _add_config(p)
     _add_source_overrides(p)
-    p.add_argument("--source", default="sim", help="sim | dataset:DIR | rosbag:PATH | rosbridge:ws://HOST:PORT "
-                                                    "(default: sim)")
+    p.add_argument("--source", default="sim",
+                   help="sim | dataset:DIR | frames:DIR | video:LEFT,RIGHT | video:FILE?layout=side-by-side|top-bottom | "
+                        "rosbag:PATH | rosbridge:ws://HOST:PORT (default: sim)")
     p.add_argument("--frames", type=_frames_arg, default=None, metavar="N",
                    help="process at most N frames, N >= 1 (default: a recording or data set whole, a live source "
                         "until Ctrl-C, the simulator 300); a limit is printed")
