@@ -524,16 +524,23 @@ def cmd_speed(args: argparse.Namespace) -> int:
 def add_seg_parsers(subparsers: argparse._SubParsersAction) -> None:
     """Mount ``seg train`` and ``seg eval`` under the ``safear`` parser's sub-commands."""
     from pipeline.seg.models import MODEL_NAMES
+    from server.cli import HelpFormatter
 
     seg = subparsers.add_parser("seg", help="learned vessel segmentation: train, evaluate (paper Table II)")
     ssub = seg.add_subparsers(dest="seg_command", required=True)
 
-    p = ssub.add_parser("export", help="render the six simulated videos (folds) with vessel masks")
-    p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults")
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--frames-per-video", type=int, default=20)
-    p.add_argument("--scale", type=float, default=1 / 3, help="simulator render scale of the native size")
-    p.add_argument("--quiet", action="store_true")
+    p = ssub.add_parser("export", help="render the six simulated videos (folds) with vessel masks",
+                        formatter_class=HelpFormatter)
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file overriding config.toml defaults (default: config.toml alone)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="new or empty folder to write: folds.json and, per video, images/ (rectified left BGR at "
+                        "the working size) and masks/ (vessel masks, 0/255)")
+    p.add_argument("--frames-per-video", type=int, default=20, help="frames rendered per video (= per fold)")
+    p.add_argument("--scale", type=float, default=1 / 3,
+                   help="simulator render scale of the native size (default: 1/3, which renders 640x360 raw "
+                        "images: fast)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (default: progress bar shown)")
     p.set_defaults(func=cmd_export)
 
     from pipeline.seg.train import TrainConfig
@@ -610,40 +617,63 @@ def add_seg_parsers(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar (default: progress bar shown)")
     p.set_defaults(func=cmd_train)
 
-    p = ssub.add_parser("eval", help="Table II of trained weights (or of training results with --table)")
+    p = ssub.add_parser("eval", help="Table II of trained weights (or of training results with --table)",
+                        formatter_class=HelpFormatter)
     p.add_argument("--data", type=Path, default=None,
-                   help="DRIVE root (test split), simulated export, or a folder with images/ and masks/")
-    p.add_argument("--images", type=Path, default=None, help="folder of images (pairs by full file stem)")
+                   help="DRIVE root (test split), simulated export, or a folder with images/ and masks/ "
+                        "(default: none; or give --images/--masks)")
+    p.add_argument("--images", type=Path, default=None,
+                   help="folder of images (pairs by full file stem) (default: none; needs --masks)")
     p.add_argument("--masks", type=Path, default=None,
-                   help="folder of masks; another resolution of the same aspect is resized (nearest)")
-    p.add_argument("--fov", type=Path, default=None, help="FOV masks: metrics only inside them")
-    p.add_argument("--weights", type=Path, action="append", default=[], help="checkpoint(s) (.pt), repeatable")
-    p.add_argument("--table", type=Path, nargs="+", default=None, help="merge `seg train --results` JSON files")
+                   help="folder of masks; another resolution of the same aspect is resized (nearest) "
+                        "(default: none)")
+    p.add_argument("--fov", type=Path, default=None,
+                   help="--images data: folder of FOV masks, metrics only inside them (default: none = whole image)")
+    p.add_argument("--weights", type=Path, action="append", default=[],
+                   help="checkpoint (.pt) to evaluate; repeat for several (default: none; required unless --table)")
+    p.add_argument("--table", type=Path, nargs="+", default=None,
+                   help="instead of evaluating, merge these `seg train --results` JSON files into one table "
+                        "(default: none)")
     p.add_argument("--all-folds", action="store_true", help="sim export: every fold, not only the held-out one")
-    p.add_argument("--overlap", type=float, default=0.25, help="sliding-window overlap")
+    p.add_argument("--overlap", type=float, default=0.25,
+                   help="sliding-window overlap, fraction of the window side (DRIVE, or --sliding-window)")
     p.add_argument("--sliding-window", action="store_true",
                    help="sim export / folder: 128x128 windows, not whole frames (default: whole frames, as live)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast inference")
-    p.add_argument("--threshold", type=float, default=None, help="override the checkpoint's tuned threshold")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--device", default=None)
+    p.add_argument("--threshold", type=float, default=None,
+                   help="probability threshold of a vessel pixel, 0-1, overriding the checkpoint's "
+                        "(default: the checkpoint's threshold tuned on its validation split)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0 = as many as torch chooses)")
+    p.add_argument("--device", default=None, help="cpu | cuda: where the checkpoint runs (default: cpu)")
     p.add_argument("--json", action="store_true", help="keys: dice accuracy specificity sensitivity precision "
                                                        "pr_auc ms_per_frame")
     p.set_defaults(func=cmd_eval)
 
-    p = ssub.add_parser("onnx", help="export checkpoints to ONNX beside them (torch-free live segmenter)")
-    p.add_argument("--weights", type=Path, nargs="+", required=True)
+    p = ssub.add_parser("onnx", help="export checkpoints to ONNX beside them (torch-free live segmenter)",
+                        formatter_class=HelpFormatter)
+    p.add_argument("--weights", type=Path, nargs="+", required=True,
+                   help="checkpoint(s) (.pt); each gets NAME.onnx beside it, with the metadata the live segmenter "
+                        "needs (fixed-window networks such as UNETR cannot be exported)")
     p.set_defaults(func=cmd_onnx)
 
-    p = ssub.add_parser("speed", help="live segmenter ms per 640x360 frame for each backend / input width")
-    p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults")
+    p = ssub.add_parser("speed", help="live segmenter ms per 640x360 frame for each backend / input width",
+                        formatter_class=HelpFormatter)
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file overriding config.toml defaults (default: config.toml alone)")
     p.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the shipped simulator UNet)")
     p.add_argument("--backend", nargs="+", default=["onnx", "torch_bf16", "torch"],
-                   choices=["onnx", "torch_bf16", "torch", "auto"])
-    p.add_argument("--input-width", type=int, nargs="+", default=[0], help="network input widths (0 = as trained)")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--frames", type=int, default=50)
-    p.add_argument("--json", action="store_true")
+                   choices=["onnx", "torch_bf16", "torch", "auto"],
+                   help="backends to time, one row each: onnx = ONNX Runtime, torch_bf16 = PyTorch with bf16 "
+                        "autocast, torch = PyTorch fp32, auto = the live segmenter's choice "
+                        "(default: onnx torch_bf16 torch)")
+    p.add_argument("--input-width", type=int, nargs="+", default=[0],
+                   help="network input widths to time, px (default: 0 = the width the weights were trained at)")
+    p.add_argument("--threads", type=int, default=2, help="CPU threads of the backend (0 = as many as the library chooses)")
+    p.add_argument("--frames", type=int, default=50,
+                   help="timed frames per backend and width (after 3 warm-up frames)")
+    p.add_argument("--json", action="store_true",
+                   help="print the rows as JSON (default: a text table); keys: backend input_width threads "
+                        "ms_median ms_mean ms_p90 cpu_ms_median frames load_average_1min")
     p.set_defaults(func=cmd_speed)
 
 

@@ -287,19 +287,26 @@ def cmd_stereo_train(args: argparse.Namespace) -> int:
 
 
 def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
-    """Mount ``stereo eval`` under the ``safear`` parser."""
+    """Mount ``stereo eval`` and ``stereo train`` under the ``safear`` parser."""
+    from pipeline.stereo.train import StereoTrainConfig
+    from server.cli import HelpFormatter
+
     stereo = sub.add_parser("stereo", help="stereo depth benchmark (paper Table I)").add_subparsers(
         dest="stereo_command", required=True)
-    p = stereo.add_parser("eval", help="score disparity methods against ground truth (docs/stereo.md)")
-    p.add_argument("--config", type=Path, default=None, help="TOML file overriding config.toml defaults")
+    p = stereo.add_parser("eval", help="score disparity methods against ground truth (docs/stereo.md)",
+                          formatter_class=HelpFormatter)
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file overriding config.toml defaults (default: config.toml alone)")
     src = p.add_argument_group("data (exactly one)")
-    src.add_argument("--data", type=Path, default=None, help="SERV-CT root or a `safear sim export` folder")
-    src.add_argument("--builtin", choices=["motorcycle"], default=None, help="built-in pair (scikit-image)")
-    src.add_argument("--left", type=Path, default=None, help="rectified left image")
-    src.add_argument("--right", type=Path, default=None, help="rectified right image")
+    src.add_argument("--data", type=Path, default=None,
+                     help="SERV-CT root or a `safear sim export` folder (default: none)")
+    src.add_argument("--builtin", choices=["motorcycle"], default=None,
+                     help="built-in pair: Middlebury Motorcycle from scikit-image (default: none)")
+    src.add_argument("--left", type=Path, default=None, help="rectified left image (default: none)")
+    src.add_argument("--right", type=Path, default=None, help="rectified right image (default: none)")
     src.add_argument("--gt", type=Path, default=None,
-                     help="ground-truth disparity (PNG/TIFF/PFM/NPY); without it --left/--right are scored "
-                          "without truth (density, photometric L1)")
+                     help="ground-truth disparity of the left image (PNG/TIFF/PFM/NPY); without it --left/--right "
+                          "are scored without truth (density, photometric L1) (default: none)")
     src.add_argument("--source", default=None, metavar="frames:DIR",
                      help="a frames folder (left/, right/; docs/run.md), scored without truth, per pair (default: none)")
     p.add_argument("--mask", type=Path, default=None,
@@ -313,17 +320,24 @@ def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
                         "(default: [camera] work_width; 0 = as given)")
     p.add_argument("--min-disparity", type=int, default=None,
                    help="fix the search range's (signed) minimum, px (default: [disparity] range, auto)")
-    p.add_argument("--gt-scale", type=float, default=1.0, help="stored GT value / disparity px (256 for 16-bit PNG)")
+    p.add_argument("--gt-scale", type=float, default=1.0,
+                   help="single pair: stored GT value per disparity px, e.g. 256 for 16-bit PNG")
     p.add_argument("--gt-invalid", type=float, default=None,
                    help="stored GT value meaning 'no truth' (default 0 for integer files; non-finite always)")
-    p.add_argument("--focal-px", type=float, default=None, help="single pair: focal length, px (enables depth)")
-    p.add_argument("--baseline-m", type=float, default=None, help="single pair: baseline, m (enables depth)")
-    p.add_argument("--doffs", type=float, default=0.0, help="single pair: cx_left - cx_right, px")
+    p.add_argument("--focal-px", type=float, default=None,
+                   help="single pair: focal length, px; with --baseline-m enables the depth metrics "
+                        "(default: none = disparity metrics only)")
+    p.add_argument("--baseline-m", type=float, default=None,
+                   help="single pair: stereo baseline, m; with --focal-px enables the depth metrics "
+                        "(default: none = disparity metrics only)")
+    p.add_argument("--doffs", type=float, default=0.0,
+                   help="single pair: cx_left - cx_right of the rectified cameras, px (depth Z = f B / (d - doffs))")
     p.add_argument("--reference", default="CT", help="SERV-CT reference: CT (default) or RGB")
     p.add_argument("--noc", action="store_true", help="SERV-CT: also exclude occluded / non-overlapping pixels")
-    p.add_argument("--frames", type=int, default=None, help="at most this many pairs / frames")
-    p.add_argument("--start", type=int, default=0, help="simulator export: first frame")
-    p.add_argument("--stride", type=int, default=1, help="simulator export: every S-th frame")
+    p.add_argument("--frames", type=int, default=None,
+                   help="at most this many pairs / frames (default: all)")
+    p.add_argument("--start", type=int, default=0, help="simulator export: index of the first frame scored")
+    p.add_argument("--stride", type=int, default=1, help="simulator export: score every S-th frame")
     p.add_argument("--method", action="append", default=None, metavar="NAME",
                    help=f"method to score (repeatable; default all: {', '.join(available_methods())})")
     p.add_argument("--num-disparities", type=int, default=None,
@@ -331,24 +345,50 @@ def add_stereo_parsers(sub: argparse._SubParsersAction) -> None:
                         "truth) or [disparity] range (auto: feature matches per pair)")
     p.add_argument("--weights", type=Path, default=None, help="sgbm_net checkpoint (default: the committed one)")
     p.add_argument("--threads", type=int, default=1, help="torch threads for sgbm_net (default 1)")
-    p.add_argument("--repeat", type=int, default=1, help="time each method this many times per pair (median)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="run each method this many times per pair; its time is the median")
     p.add_argument("--json", action="store_true", help="print {method: figures} as JSON")
-    p.add_argument("--results", type=Path, default=None, help="also write the figures to this JSON file")
+    p.add_argument("--results", type=Path, default=None,
+                   help="also write the figures to this JSON file (default: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_stereo_eval)
 
-    p = stereo.add_parser("train", help="train the sgbm_net refinement network on synthetic data (docs/stereo.md)")
+    p = stereo.add_parser("train", help="train the sgbm_net refinement network on synthetic data (docs/stereo.md)",
+                          formatter_class=HelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.pt)")
-    p.add_argument("--sim", type=Path, action="append", default=[], help="simulator export to add (repeatable)")
-    for name, typ in (("seed", int), ("synth-pairs", int), ("val-pairs", int), ("sim-frames", int),
-                      ("steps", int), ("batch", int), ("num-disparities", int), ("crop", int), ("lr", float), ("width", int),
-                      ("stem", int), ("pool", int), ("loss-clip", float), ("valid-limit", float), ("threads", int),
-                      ("max-minutes", float), ("smooth-radius", int), ("smooth-eps", float)):
-        p.add_argument(f"--{name}", type=typ, default=None)
+    p.add_argument("--sim", type=Path, action="append", default=[],
+                   help="simulator export whose frames are added to the training data, repeatable "
+                        "(default: none, synthetic scenes only)")
+    fields = StereoTrainConfig.model_fields
+    for name, typ, text in (
+            ("seed", int, "seed of the synthetic scenes, the training crops and the network initialisation"),
+            ("synth-pairs", int, "random synthetic scenes (320x256 px) generated for training"),
+            ("val-pairs", int, "further synthetic scenes generated for validation"),
+            ("sim-frames", int, "frames taken, evenly spaced, from each --sim export"),
+            ("steps", int, "optimiser steps (Adam; the learning rate decays to 0 over them, cosine)"),
+            ("batch", int, "training windows per optimiser step"),
+            ("num-disparities", int, "SGBM search range while building the data, px (covers the synthetic "
+                                     "scenes' 60 px largest disparity)"),
+            ("crop", int, "side of the random training windows, px (even)"),
+            ("lr", float, "initial learning rate of Adam"),
+            ("width", int, "channels of the network's dilated residual blocks (run at 1/(2 pool))"),
+            ("stem", int, "channels of the network's stem features (run at 1/pool)"),
+            ("pool", int, "down-sampling of the network's input features: it runs at 1/pool and 1/(2 pool)"),
+            ("loss-clip", float, "truncate the per-pixel loss at this error, px (0 = no truncation)"),
+            ("valid-limit", float, "with --residual-everywhere: bound the correction of SGBM's own pixels to +- "
+                                   "this, px (0 = unbounded)"),
+            ("threads", int, "torch CPU threads (training runs with deterministic algorithms)"),
+            ("max-minutes", float, "stop early (and say so) after this many minutes of training steps"),
+            ("smooth-radius", int, "with --smooth-gate: guided-filter radius of the smoothing, px"),
+            ("smooth-eps", float, "with --smooth-gate: guided-filter regularisation, grey levels squared "
+                                  "(larger = smoother across weak edges)")):
+        default = fields[name.replace("-", "_")].default
+        p.add_argument(f"--{name}", type=typ, default=None, help=f"{text} (default: {default})")
     p.add_argument("--residual-everywhere", dest="holes_only", action="store_false", default=None,
                    help="let the network correct SGBM's own pixels too (default: holes only)")
     p.add_argument("--smooth-gate", dest="smooth_gate", action="store_true", default=None,
-                   help="learn a per-pixel gate between SGBM's pixels and their edge-aware smoothing")
+                   help="learn a per-pixel gate between SGBM's pixels and their edge-aware smoothing "
+                        "(default: off)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_stereo_train)
 

@@ -11,17 +11,6 @@ import pytest
 
 from server.cli import build_parser
 
-# Parsers that fail today and that other helpers of issue 15 fix on their own branches at the same time as this
-# test lands (seg: seg_cli.py; stereo: stereo_cli.py; calibration: sim calibration; study: server/study/cli.py).
-# The lead empties this set after merging them; one that already passes shows as XPASS, not as a failure.
-HELP_XFAIL_PENDING_OTHER_BRANCHES: set[str] = {
-    "seg export", "seg train", "seg eval", "seg onnx", "seg speed",
-    "stereo eval", "stereo train",
-    "sim calibration",
-    "study report", "study export", "study demo", "study serve",
-}
-
-
 def _walk(parser: argparse.ArgumentParser, path: str = "") -> list[tuple[str, argparse.ArgumentParser]]:
     found = [(path, parser)] if path else []
     for action in parser._actions:
@@ -59,9 +48,7 @@ def test_the_walk_finds_every_subcommand():
 
 
 @pytest.mark.parametrize("path,parser", PARSERS, ids=[p for p, _ in PARSERS])
-def test_every_option_has_help_showing_its_default(path, parser, request):
-    if path in HELP_XFAIL_PENDING_OTHER_BRANCHES:
-        request.applymarker(pytest.mark.xfail(reason="help texts fixed on another branch of issue 15", strict=False))
+def test_every_option_has_help_showing_its_default(path, parser):
     problems = help_problems(parser)
     assert not problems, f"safear {path}: " + "; ".join(problems)
 
