@@ -15,6 +15,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 from pipeline.distance.capsule import DistanceConfig
+from pipeline.distance.contact import ContactConfig
 from pipeline.geometry.camera_calibration import CameraCalibrationConfig
 from pipeline.perception.disparity import DisparityConfig
 from pipeline.perception.preprocess import CameraConfig
@@ -92,6 +93,7 @@ class SafeARConfig(BaseModel):
     reconstruction: ReconstructionConfig = ReconstructionConfig()
     registration: RegistrationConfig = RegistrationConfig()
     distance: DistanceConfig = DistanceConfig()
+    contact: ContactConfig = ContactConfig()
     overlay: OverlayConfig = OverlayConfig()
     server: ServerConfig = ServerConfig()
     study: StudyConfig = StudyConfig()

@@ -35,6 +35,7 @@ import numpy as np
 
 from pipeline.config import SafeARConfig
 from pipeline.distance.capsule import InstrumentDistancer, correct_psm1
+from pipeline.distance.contact import ContactMonitor
 from pipeline.geometry.calibration import StereoCalibration
 from pipeline.perception.disparity import make_disparity, vessel_window
 from pipeline.perception.preprocess import FrameError, Rectifier
@@ -134,6 +135,7 @@ class Pipeline:
         self.reprojector = Reprojector(self.rectified, calibration.T_lcam_ecm, cfg.reconstruction)
         self.registrar = Registrar(preop, cfg.registration) if preop is not None else None
         self.distancer = InstrumentDistancer(cfg.distance, preop)
+        self.contact = ContactMonitor(cfg.contact)  # time to contact + warning state (state across frames)
         # Built with or without a model: without one it still draws the gauges and a NO PRE-OP MODEL banner.
         self.renderer = OverlayRenderer(self.rectified, calibration.T_lcam_ecm, preop, cfg.overlay)
         self.preop_error = preop_error
@@ -352,6 +354,9 @@ class Pipeline:
                 kin = frame.psm2
                 psm2 = guarded("distance", lambda: self._distance(kin.tip_ecm, kin.rcm_ecm, per.cloud, reg)) or psm2
 
+        # 6b. time to contact and warning state (NO DATA when the distance is unknown or the inputs stale)
+        contact = self.contact(frame.stamp_s, psm1, psm2, fresh=not (per.status & _INPUT_MISSING))
+
         # 7. AR rendering (NO DATA wherever an input is missing or stale)
         overlay_left = overlay_right = None
         if self.render:
@@ -370,6 +375,7 @@ class Pipeline:
                         stale=bool(per.status & _INPUT_MISSING),
                         status=per.status,
                         executor=self._worker(),
+                        contact=contact,
                     ),
                 )
                 if out is not None:
@@ -399,6 +405,8 @@ class Pipeline:
             depth_m=per.depth,
             messages=messages,
             truth=frame.truth,
+            contact_psm1=contact[0],
+            contact_psm2=contact[1],
         )
 
     def _distance(self, tip: np.ndarray, rcm: np.ndarray, cloud: np.ndarray | None, reg: RegistrationState):

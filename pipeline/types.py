@@ -11,8 +11,12 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from pipeline.distance.contact import ContactState
 
 
 class Status(enum.IntFlag):
@@ -162,6 +166,9 @@ class FrameResult:
     """(h, w) float32, rect_lcam z in m; NaN invalid."""
     messages: list[str] = field(default_factory=list)
     truth: FrameTruth | None = None
+    contact_psm1: ContactState | None = None
+    contact_psm2: ContactState | None = None
+    """Time to contact and warning state per instrument (pipeline/distance/contact.py); None: not computed."""
 
     @property
     def min_distance_m(self) -> float:

@@ -218,6 +218,8 @@ def _mount_optional(sub: argparse._SubParsersAction, sim: argparse._SubParsersAc
         pass
     else:
         add_stereo_parsers(sub)
+    from pipeline.evaluation.contact_cli import add_contact_parsers  # issue 20: safear sim contact-eval
+    add_contact_parsers(sim)
 
 
 def command_line(command: str, **values: Any) -> str:

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict
 from pipeline.geometry.calibration import RectifiedStereo
 from pipeline.geometry.transforms import transform_points
 from pipeline.registration.preop import PreopModel
+from pipeline.rendering.contact_badge import draw_contact_badge
 from pipeline.rendering.gauges import GaugePainter, distance_colour
 from pipeline.types import InstrumentDistance, Status
 
@@ -318,6 +319,7 @@ class OverlayRenderer:
         show_model: bool = True,
         show_gauges: bool = True,
         executor: Executor | None = None,
+        contact: tuple | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Render one frame.
 
@@ -329,6 +331,8 @@ class OverlayRenderer:
             status: the frame's flags; ``TRACKING_LOST`` hides the model.
             executor: when given, the right eye is drawn on it while the calling thread draws the left (the
                 rasteriser is numpy, which releases the GIL inside its array operations).
+            contact: (PSM1, PSM2) ``ContactState`` (pipeline/distance/contact.py): a TTC / warning strip under
+                each gauge (pipeline/rendering/contact_badge.py); None draws none.
         Returns:
             (left, right) new BGR uint8 images with the model, gauges and NO DATA marks.
         """
@@ -357,6 +361,9 @@ class OverlayRenderer:
                     x, y, _, _ = self.gauge_rect(side)
                     value = d.distance_m if d is not None else float("nan")
                     self.gauge_painter(side).draw(img, (x, y), value, no_data=stale)
+                    if contact is not None:
+                        draw_contact_badge(img, self.gauge_rect(side), None if stale else
+                                           contact[0 if side == "right" else 1], danger_m=self.cfg.danger_m)
             if banner is not None:
                 self._banner(img, banner, y_frac=0.08, colour=(0, 200, 255), big=False)
             if stale:

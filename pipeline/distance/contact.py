@@ -1,0 +1,309 @@
+"""Contact prediction: time to contact (TTC) per instrument and a warning state with hysteresis.
+
+The gauge says how far an instrument is; this stage says how soon it will touch. Per instrument, per frame:
+
+    monitor = ContactMonitor(cfg.contact)
+    c1, c2 = monitor(stamp_s, psm1, psm2, fresh=True)   # InstrumentDistance x 2 -> ContactState x 2
+
+Why a filter. The measured distance (``InstrumentDistance.distance_m``) carries the registration's jitter: ICP
+moves the registered model by a fraction of a millimetre from frame to frame, so differencing two distances at
+30 Hz gives closing speeds with errors of several cm/s, and a raw TTC (d / -dd/dt) would swing from seconds to
+infinity and back. A constant-velocity Kalman filter on the closest-point distance (state ``[d, dd/dt]``,
+white-acceleration process noise ``accel_sigma_mps2``, distance measurement noise ``distance_sigma_m``) averages
+that jitter with a known, tunable lag, and needs nothing but the distance the pipeline already has. Frame
+intervals are irregular (dropped camera frames, a slow global registration): every prediction step uses the
+dt between the frames' capture stamps, so a long interval widens the uncertainty instead of being mistaken for
+one frame. A gap longer than ``max_gap_s`` (or a jump back in time) restarts the filter.
+
+Kinematics. The dVRK's kinematics are far less noisy than a registered distance, and they see the instrument
+move before the distance has changed by more than its noise. When the closest points are known, the velocity
+of the instrument's closest point (the axis point at the same fraction between RCM and tip, differenced
+between frames: ``(1 - s) v_rcm + s v_tip``) projected on the closest-point direction (vessel -> instrument,
+unit) is a second measurement of dd/dt, with noise ``sqrt(2) kinematic_sigma_m / dt``. It measures the
+instrument's motion only (the vessel is taken as static in ecm between frames); the distance measurement
+keeps the filter honest when the tissue moves.
+
+TTC = filtered distance / closing speed, where the closing speed is ``-dd/dt``; reported only while closing
+faster than ``min_closing_mps`` and than ``ttc_sigma_gate`` standard deviations of the filtered closing speed
+(None otherwise: moving away or hovering has no time to contact, and a closing speed within the filter's own
+noise is not evidence of an approach - without that gate a noisy hover near the vessel raises TTC warnings).
+
+Warning state (``ContactState.level``):
+- ``"no_data"``: the distance is unknown or stale (``known=False`` / ``fresh=False``): never "clear". The
+  filter keeps its state over short gaps but reports nothing from it.
+- ``"warning"``: turns on when the filtered distance is under ``danger_m`` or the TTC is under ``t_warn_s``;
+  turns off only when the distance is at least ``danger_m + release_margin_m`` AND the TTC is None or at least
+  ``t_release_s`` AND the warning has lasted ``min_hold_s`` (hysteresis on both thresholds plus a hold time, so
+  a hover at the threshold does not flicker).
+- ``"clear"``: known, fresh, and not warning.
+After NO DATA the warning state starts again from the first fresh distance (on if either rule holds).
+
+Pure: arrays and dataclasses in and out, state only inside the monitor objects. Units: m, s, m/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline.types import InstrumentDistance
+
+Level = Literal["no_data", "clear", "warning"]
+
+
+class ContactConfig(BaseModel):
+    """``[contact]`` in config.toml: the time-to-contact filter and the warning state's thresholds."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    danger_m: float = Field(0.005, gt=0)
+    """Warning on when the filtered distance is under this (the paper's 0.5 cm contact threshold), m."""
+    release_margin_m: float = Field(0.002, ge=0)
+    """Warning off only once the distance is at least danger_m + this, m (hysteresis)."""
+    t_warn_s: float = Field(0.5, ge=0)
+    """Warning on when the time to contact is under this, s (0 = distance rule only)."""
+    t_release_s: float = Field(0.75, ge=0)
+    """Warning off only once the time to contact is None or at least this, s (>= t_warn_s)."""
+    min_hold_s: float = Field(0.5, ge=0)
+    """A warning lasts at least this long, s."""
+    min_closing_mps: float = Field(0.002, ge=0)
+    """TTC is reported only while closing faster than this, m/s (slower: hovering, no TTC)."""
+    ttc_sigma_gate: float = Field(2.0, ge=0)
+    """... and faster than this many standard deviations of the filtered closing speed (noise is not motion)."""
+    accel_sigma_mps2: float = Field(0.15, gt=0)
+    """Kalman process noise: white acceleration of the distance, m/s^2 (instrument manoeuvres)."""
+    distance_sigma_m: float = Field(0.0008, gt=0)
+    """Kalman measurement noise of the distance (registration jitter), m."""
+    use_kinematics: bool = True
+    """Also update the filter with the closest point's kinematic velocity along the closest-point direction."""
+    kinematic_sigma_m: float = Field(0.0002, gt=0)
+    """Noise of one kinematic position (tip/RCM), m; the velocity's noise is sqrt(2) x this / dt."""
+    max_gap_s: float = Field(0.5, gt=0)
+    """A gap between fresh distances longer than this restarts the filter, s."""
+
+    @model_validator(mode="after")
+    def _release_after_warn(self) -> "ContactConfig":
+        if self.t_release_s < self.t_warn_s:
+            raise ValueError(f"t_release_s ({self.t_release_s}) must be >= t_warn_s ({self.t_warn_s})")
+        return self
+
+
+@dataclass(frozen=True)
+class ContactState:
+    """One instrument's contact prediction for one frame."""
+
+    level: Level = "no_data"
+    """"no_data" (distance unknown or stale), "clear" or "warning"."""
+    reason: str = ""
+    """Why warning: "distance", "ttc", "hold" (kept on by the hysteresis); why no_data: "unknown", "stale"."""
+    ttc_s: float | None = None
+    """Time to contact, s; None when not closing (or no data)."""
+    distance_m: float = float("nan")
+    """Filtered distance, m; NaN under no_data."""
+    closing_mps: float = float("nan")
+    """Filtered closing speed (-dd/dt), m/s, positive when approaching; NaN under no_data."""
+
+    @property
+    def warning(self) -> bool:
+        return self.level == "warning"
+
+
+class DistanceKalman:
+    """Constant-velocity Kalman filter on one scalar distance: state x = [d (m), dd/dt (m/s)].
+
+    Initialised from the first measurement with an unknown rate; the second measurement sets the rate by
+    two-point differencing (standard track initiation), so a constant-velocity trace is followed exactly from
+    the second sample on.
+    """
+
+    def __init__(self, *, accel_sigma_mps2: float, distance_sigma_m: float) -> None:
+        self.q = float(accel_sigma_mps2) ** 2
+        self.r = float(distance_sigma_m) ** 2
+        self.x = np.zeros(2)
+        self.P = np.eye(2)
+        self.n = 0
+        """Distance updates since the (re)start."""
+        self._first: tuple[float, float] | None = None
+
+    def reset(self) -> None:
+        self.n = 0
+        self._first = None
+
+    def predict(self, dt: float) -> None:
+        if self.n < 2 or dt <= 0:
+            return
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        Q = self.q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + Q
+
+    def update_distance(self, z: float, t: float) -> None:
+        if self.n == 0:
+            self._first = (t, z)
+            self.x = np.array([z, 0.0])
+            self.P = np.diag([self.r, 1.0])
+        elif self.n == 1:
+            t0, z0 = self._first
+            dt = t - t0
+            if dt <= 0:  # a repeated stamp: it replaces the first sample
+                self._first = (t, z)
+                self.x = np.array([z, 0.0])
+                return
+            self.x = np.array([z, (z - z0) / dt])
+            self.P = np.array([[self.r, self.r / dt], [self.r / dt, 2 * self.r / dt**2]])
+        else:
+            self._update(np.array([1.0, 0.0]), z, self.r)
+        self.n += 1
+
+    def update_rate(self, z: float, var: float) -> None:
+        if self.n >= 1:
+            self._update(np.array([0.0, 1.0]), z, var)
+
+    def _update(self, H: np.ndarray, z: float, var: float) -> None:
+        S = float(H @ self.P @ H) + var
+        K = self.P @ H / S
+        self.x = self.x + K * (z - float(H @ self.x))
+        self.P = (np.eye(2) - np.outer(K, H)) @ self.P
+        self.P = 0.5 * (self.P + self.P.T)
+
+
+def _axis_fraction(point: np.ndarray, tip: np.ndarray, rcm: np.ndarray) -> float:
+    axis = tip - rcm
+    n2 = float(axis @ axis)
+    return 0.0 if n2 <= 0 else float(np.clip((point - rcm) @ axis / n2, 0.0, 1.0))
+
+
+class ContactPredictor:
+    """One instrument's filter and warning latch; ``update`` once per frame, in time order."""
+
+    def __init__(self, cfg: ContactConfig) -> None:
+        self.cfg = cfg
+        self.kf = DistanceKalman(accel_sigma_mps2=cfg.accel_sigma_mps2, distance_sigma_m=cfg.distance_sigma_m)
+        self._t: float | None = None
+        """Stamp of the last fresh distance, s."""
+        self._kin: tuple[float, np.ndarray, np.ndarray] | None = None
+        """(stamp, tip, rcm) of the last known kinematics."""
+        self._on_since: float | None = None
+
+    def reset(self) -> None:
+        self.kf.reset()
+        self._t = None
+        self._kin = None
+        self._on_since = None
+
+    def update(
+        self,
+        stamp_s: float,
+        distance_m: float,
+        *,
+        fresh: bool = True,
+        point_on_instrument: np.ndarray | None = None,
+        point_on_vessel: np.ndarray | None = None,
+        tip: np.ndarray | None = None,
+        rcm: np.ndarray | None = None,
+    ) -> ContactState:
+        """One frame. ``distance_m`` NaN = unknown; ``fresh=False`` = the frame's inputs are stale or missing.
+
+        Args:
+            stamp_s: capture time, s (source clock).
+            point_on_instrument, point_on_vessel, tip, rcm: (3,) m, ecm, from the distance stage (optional;
+                they give the kinematic rate measurement).
+        """
+        cfg = self.cfg
+        known = bool(np.isfinite(distance_m)) and fresh
+        if not known:
+            self._on_since = None
+            self._kin = None
+            return ContactState(level="no_data", reason="stale" if not fresh else "unknown")
+        t = float(stamp_s)
+        dt = 0.0 if self._t is None else t - self._t
+        if self._t is None or dt < 0.0 or dt > cfg.max_gap_s:
+            self.kf.reset()  # first sample, a long gap or time going backwards: start again
+            self._kin = None
+            dt = 0.0
+        self.kf.predict(dt)
+        self.kf.update_distance(float(distance_m), t)
+        self._t = t
+        if cfg.use_kinematics:
+            self._kinematic_rate(t, point_on_instrument, point_on_vessel, tip, rcm)
+
+        d_f, rate = float(self.kf.x[0]), float(self.kf.x[1])
+        closing = -rate if self.kf.n >= 2 else float("nan")
+        ttc = None
+        sigma = math.sqrt(max(float(self.kf.P[1, 1]), 0.0))
+        if math.isfinite(closing) and closing > max(cfg.min_closing_mps, cfg.ttc_sigma_gate * sigma):
+            ttc = max(d_f, 0.0) / closing
+
+        by_distance = d_f < cfg.danger_m
+        by_ttc = ttc is not None and ttc < cfg.t_warn_s
+        if by_distance or by_ttc:
+            if self._on_since is None:
+                self._on_since = t
+            return ContactState("warning", "distance" if by_distance else "ttc", ttc, d_f, closing)
+        if self._on_since is not None:
+            released = (d_f >= cfg.danger_m + cfg.release_margin_m
+                        and (ttc is None or ttc >= cfg.t_release_s)
+                        and t - self._on_since >= cfg.min_hold_s)
+            if not released:
+                return ContactState("warning", "hold", ttc, d_f, closing)
+            self._on_since = None
+        return ContactState("clear", "", ttc, d_f, closing)
+
+    def _kinematic_rate(self, t, p_inst, p_vessel, tip, rcm) -> None:
+        if tip is None or rcm is None:
+            self._kin = None
+            return
+        tip = np.asarray(tip, float).reshape(3)
+        rcm = np.asarray(rcm, float).reshape(3)
+        prev, self._kin = self._kin, (t, tip, rcm)
+        if prev is None or p_inst is None or p_vessel is None:
+            return
+        t0, tip0, rcm0 = prev
+        dt = t - t0
+        if not (0.0 < dt <= self.cfg.max_gap_s):
+            return
+        p_inst = np.asarray(p_inst, float).reshape(3)
+        normal = p_inst - np.asarray(p_vessel, float).reshape(3)
+        norm = float(np.linalg.norm(normal))
+        if not (norm > 1e-6 and np.all(np.isfinite(normal))):
+            return  # touching or penetrating: no direction
+        s = _axis_fraction(p_inst, tip, rcm)
+        v = ((1 - s) * (rcm - rcm0) + s * (tip - tip0)) / dt
+        var = 2.0 * (self.cfg.kinematic_sigma_m / dt) ** 2
+        self.kf.update_rate(float(v @ normal / norm), var)
+
+
+class ContactMonitor:
+    """Both instruments' predictors (PSM1, PSM2); call once per frame, in order."""
+
+    def __init__(self, cfg: ContactConfig) -> None:
+        self.cfg = cfg
+        self.psm1 = ContactPredictor(cfg)
+        self.psm2 = ContactPredictor(cfg)
+
+    def __call__(
+        self, stamp_s: float, psm1: InstrumentDistance, psm2: InstrumentDistance, *, fresh: bool = True
+    ) -> tuple[ContactState, ContactState]:
+        """(PSM1, PSM2) states. ``fresh=False``: the frame's inputs are stale or missing (NO DATA for both)."""
+        return tuple(
+            pred.update(stamp_s, d.distance_m, fresh=fresh, point_on_instrument=d.point_on_instrument_ecm,
+                        point_on_vessel=d.point_on_vessel_ecm, tip=d.tip_ecm, rcm=d.rcm_ecm)
+            for pred, d in ((self.psm1, psm1), (self.psm2, psm2))
+        )
+
+
+def predict_trace(
+    t: np.ndarray, d: np.ndarray, cfg: ContactConfig, *, fresh: np.ndarray | None = None
+) -> list[ContactState]:
+    """One instrument's states over a whole trace (evaluation and tests): (N,) s stamps, (N,) m distances
+    (NaN unknown), optional (N,) bool freshness; distances only (no kinematic rate)."""
+    t = np.asarray(t, float)
+    d = np.asarray(d, float)
+    if t.shape != d.shape or t.ndim != 1:
+        raise ValueError(f"t and d must be (N,) arrays of the same length, got {t.shape} and {d.shape}")
+    ok = np.ones(t.shape, bool) if fresh is None else np.asarray(fresh, bool)
+    pred = ContactPredictor(cfg)
+    return [pred.update(float(ti), float(di), fresh=bool(fi)) for ti, di, fi in zip(t, d, ok)]

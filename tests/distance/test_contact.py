@@ -1,0 +1,161 @@
+"""Time to contact and the warning state (pipeline/distance/contact.py) on hand-made distance traces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from pipeline.distance.contact import ContactConfig, ContactMonitor, ContactPredictor, predict_trace
+from pipeline.types import InstrumentDistance
+
+CFG = ContactConfig()
+
+
+def _irregular_stamps(n: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:
+    """30 Hz with dropped frames (one interval in five is doubled or tripled): dt comes from the stamps."""
+    rng = np.random.default_rng(seed)
+    steps = rng.choice([1, 1, 1, 2, 3], size=n)
+    return np.cumsum(steps) / fps
+
+
+class TestConstantVelocity:
+    def test_ttc_exact_on_a_constant_velocity_approach(self):
+        t = _irregular_stamps(60)
+        t = t - t[0]
+        speed = 0.04  # m/s closing
+        d = 0.08 - speed * t
+        t, d = t[d > 0], d[d > 0]
+        states = predict_trace(t, d, CFG)
+        assert states[0].ttc_s is None  # one sample: no rate yet
+        for ti, di, s in zip(t[1:], d[1:], states[1:]):
+            assert s.closing_mps == pytest.approx(speed, rel=1e-9)  # two-point start: exact from sample 2
+            if ti > 0.3:  # TTC is withheld only while the rate's uncertainty is above the gate
+                assert s.ttc_s == pytest.approx(di / speed, rel=1e-9)
+
+    def test_ttc_rule_fires_t_warn_before_contact(self):
+        fps, speed = 30.0, 0.04
+        t = np.arange(0, 1.5, 1 / fps)
+        d = 0.06 - speed * t  # contact (d = 0) at 1.5 s
+        states = predict_trace(t, d, CFG)
+        first = next(i for i, s in enumerate(states) if s.warning)
+        assert states[first].reason == "ttc"
+        assert 1.5 - t[first] == pytest.approx(CFG.t_warn_s, abs=1 / fps)
+        # the distance-only rule (d < 5 mm) would come on only 0.125 s before contact
+        assert 1.5 - t[np.flatnonzero(d < CFG.danger_m)[0]] < 0.13
+
+    def test_moving_away_has_no_ttc(self):
+        t = np.arange(0, 1, 1 / 30)
+        states = predict_trace(t, 0.01 + 0.01 * t, CFG)
+        assert all(s.ttc_s is None and s.level == "clear" for s in states[1:])
+
+
+class TestNoise:
+    def test_noisy_approach_is_filtered(self):
+        rng = np.random.default_rng(1)
+        fps, speed = 30.0, 0.02
+        t = np.arange(0, 1.5, 1 / fps)
+        truth = 0.05 - speed * t
+        d = truth + rng.normal(0, 0.0008, t.size)  # registration jitter, 0.8 mm
+        states = predict_trace(t, d, CFG)
+        late = slice(int(0.7 * fps), None)  # after the filter has settled
+        closing = np.array([s.closing_mps for s in states])[late]
+        raw = -np.diff(d)[late.start - 1:] * fps
+        assert np.median(np.abs(closing - speed)) < 0.3 * speed
+        assert np.std(closing - speed) < 0.3 * np.std(raw - speed)  # finite differences: ~3.4 cm/s of noise
+        ttc = np.array([s.ttc_s for s in states], dtype=float)[late]
+        true_ttc = truth[late] / speed
+        assert np.nanmedian(np.abs(ttc - true_ttc) / true_ttc) < 0.2
+
+    def test_hover_just_above_danger_does_not_flicker(self):
+        rng = np.random.default_rng(2)
+        fps = 30.0
+        t = np.arange(0, 30, 1 / fps)
+        d = CFG.danger_m + 0.001 + rng.normal(0, 0.0006, t.size)  # 6 mm +- 0.6 mm for 30 s
+        warn = np.array([s.warning for s in predict_trace(t, d, CFG)])
+        switches = int(np.abs(np.diff(warn.astype(int))).sum())
+        raw_switches = int(np.abs(np.diff((d < CFG.danger_m).astype(int))).sum())
+        assert raw_switches > 40  # the frame-by-frame rule flickers
+        assert switches <= 2, switches  # on / off at most once in 30 s
+        # (a dip under 5 mm holds the warning until 7 mm: conservative, but one warning, not a flicker)
+        assert warn.mean() < 0.2
+
+
+class TestStates:
+    def test_unknown_and_stale_are_no_data_never_clear(self):
+        p = ContactPredictor(CFG)
+        assert p.update(0.0, 0.03).level == "clear"
+        s = p.update(0.033, float("nan"))
+        assert (s.level, s.reason, s.ttc_s) == ("no_data", "unknown", None) and np.isnan(s.distance_m)
+        s = p.update(0.066, 0.03, fresh=False)
+        assert (s.level, s.reason) == ("no_data", "stale")
+
+    def test_a_long_gap_restarts_the_filter(self):
+        p = ContactPredictor(CFG)
+        for k in range(10):
+            p.update(k / 30, 0.03 - 0.02 * k / 30)
+        s = p.update(10 / 30 + CFG.max_gap_s + 0.1, 0.02)
+        assert s.ttc_s is None and np.isnan(s.closing_mps)  # no rate across the gap: one sample since restart
+        t0 = 10 / 30 + CFG.max_gap_s + 0.1
+        s = p.update(t0 + 1 / 30, 0.02 - 0.02 / 30)
+        assert s.closing_mps == pytest.approx(0.02)  # the rate comes from the samples after the gap only
+
+    def test_hysteresis_release_needs_margin_and_hold(self):
+        p = ContactPredictor(CFG.model_copy(update={"t_warn_s": 0.0, "t_release_s": 0.0}))
+        t = 0.0
+        for _ in range(3):
+            s = p.update(t, 0.004)
+            t += 1 / 30
+        assert s.warning and s.reason == "distance"
+        # back to 6 mm (above danger_m, under danger_m + margin = 7 mm): still warning
+        for _ in range(30):
+            s = p.update(t, 0.006)
+            t += 1 / 30
+        assert s.warning and s.reason == "hold"
+
+    def test_hold_time_keeps_a_short_warning_on(self):
+        cfg = CFG.model_copy(update={"t_warn_s": 0.0, "t_release_s": 0.0, "min_hold_s": 0.5})
+        p = ContactPredictor(cfg)
+        p.update(0.0, 0.02)
+        p.update(1 / 30, 0.02)
+        p.kf.reset()  # jump the filter straight to the new distance (no rate, no lag)
+        assert p.update(2 / 30, 0.004).warning
+        p.kf.reset()
+        states = [p.update(k / 30, 0.02) for k in range(3, 30)]
+        first_clear = next(k for k, s in zip(range(3, 30), states) if not s.warning)
+        assert (first_clear - 2) / 30 == pytest.approx(0.5, abs=1 / 30 + 1e-9)
+
+    def test_config_rejects_release_before_warn(self):
+        with pytest.raises(ValidationError, match="t_release_s"):
+            ContactConfig(t_warn_s=1.0, t_release_s=0.5)
+
+
+def test_kinematic_rate_sharpens_the_closing_speed():
+    """The tip moves straight at the vessel at 2 cm/s; the distance carries 0.8 mm of jitter. With the
+    kinematic rate the closing speed settles at once; from the distance alone it is noisier."""
+    rng = np.random.default_rng(3)
+    fps, speed = 30.0, 0.02
+    errors = {}
+    for use in (True, False):
+        mon = ContactMonitor(CFG.model_copy(update={"use_kinematics": use, "kinematic_sigma_m": 0.00005}))
+        err = []
+        for k in range(30):
+            t = k / fps
+            tip = np.array([0.0, 0.0, 0.05 - speed * t]) + rng.normal(0, 0.00005, 3)
+            d = InstrumentDistance(distance_m=0.05 - speed * t - 0.004 + rng.normal(0, 0.0008),
+                                   point_on_instrument_ecm=tip - [0, 0, 0.004], point_on_vessel_ecm=np.zeros(3),
+                                   tip_ecm=tip, rcm_ecm=np.array([0.0, 0.0, 0.15]))
+            s, _ = mon(t, d, InstrumentDistance())
+            if k >= 5:
+                err.append(s.closing_mps - speed)
+        errors[use] = float(np.sqrt(np.mean(np.square(err))))
+    assert errors[True] < 0.6 * errors[False], errors
+    assert errors[True] < 0.005
+
+
+def test_monitor_pairs_psm1_and_psm2():
+    mon = ContactMonitor(CFG)
+    a, b = mon(0.0, InstrumentDistance(distance_m=0.003), InstrumentDistance())
+    assert a.warning and a.reason == "distance" and b.level == "no_data"
+    a, b = mon(0.033, InstrumentDistance(distance_m=0.003), InstrumentDistance(distance_m=0.02), fresh=False)
+    assert a.level == b.level == "no_data"
