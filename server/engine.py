@@ -123,11 +123,26 @@ def instrument_json(d: InstrumentDistance, status: Status, kinematics_missing: S
     }
 
 
+def contact_json(state: Any, *, known: bool) -> dict[str, Any] | None:
+    """An instrument's contact prediction for the page (pipeline/distance/contact.py): ``level`` "warning",
+    "clear" or "no_data" (also whenever the gauge's distance is not shown), ``ttc_s`` (null unless closing);
+    None when the pipeline did not compute it (the page then beeps by distance alone)."""
+    if state is None:
+        return None
+    if not known or state.level == "no_data":
+        return {"level": "no_data", "reason": state.reason or "unknown", "ttc_s": None,
+                "closing_mm_s": None}
+    return {"level": state.level, "reason": state.reason, "ttc_s": _finite(state.ttc_s, 1.0, 3),
+            "closing_mm_s": _finite(state.closing_mps, 1e3, 1)}
+
+
 def frame_json(result: FrameResult) -> dict[str, Any]:
     """The per-frame telemetry the page shows (distances in mm, JSON-safe: NaN becomes null)."""
     status = Status(result.status)
     psm1 = instrument_json(result.psm1, status, Status.PSM1_KINEMATICS_MISSING)
     psm2 = instrument_json(result.psm2, status, Status.PSM2_KINEMATICS_MISSING)
+    psm1["contact"] = contact_json(result.contact_psm1, known=psm1["known"])  # TTC + warning (issue 20)
+    psm2["contact"] = contact_json(result.contact_psm2, known=psm2["known"])
     known = [d["distance_mm"] for d in (psm1, psm2) if d["distance_mm"] is not None]
     reg = result.registration
     return {

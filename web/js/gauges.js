@@ -125,7 +125,29 @@ export class Gauge {
     }
     if (text !== this.last.text) this.valueEl.textContent = text;
     if (title !== this.last.title) this.root.title = title;
-    this.last = { state, width, text, title };
+    this.last = { state, width, text, title, ttc: this.last.ttc };
+  }
+
+  /**
+   * The contact line (issue 20): `contact` is the telemetry's {level, ttc_s} for this instrument, or null for
+   * NO DATA. Bar gauges only (the surgeon view's dial lies over the image, which carries the same line).
+   */
+  showContact(contact) {
+    if (this.variant !== "bar") return;
+    if (!this.ttcEl) {
+      this.ttcEl = document.createElement("div");
+      this.ttcEl.className = "gauge-ttc";
+      this.root.appendChild(this.ttcEl);
+    }
+    const level = contact && contact.level ? contact.level : "no_data";
+    const ttc = contact && Number.isFinite(contact.ttc_s) ? `${contact.ttc_s.toFixed(1)} s` : "–";
+    const text = level === "no_data" ? "TTC NO DATA" : level === "warning" ? `WARNING · TTC ${ttc}` : `TTC ${ttc}`;
+    if (text !== this.last.ttc) {
+      this.ttcEl.textContent = text;
+      this.ttcEl.dataset.level = level;
+      this.root.classList.toggle("contact-warning", level === "warning");
+      this.last.ttc = text;
+    }
   }
 
   level(mm) {

@@ -5,6 +5,7 @@ import { VideoStream } from "./video.js";
 import { TelemetryStream } from "./telemetry.js";
 import { Gauge } from "./gauges.js";
 import { gaugeReading } from "./safety.js";
+import { WarningSound, contactLevel, soundButton, soundControl } from "./sound.js";
 import { PaintSync } from "./paint.js";
 
 const $ = (id) => document.getElementById(id);
@@ -64,6 +65,8 @@ const gauges = {
   psm2: new Gauge($("gauge-psm2"), { label: "PSM2 · left instrument", ...gaugeOpts }),
   psm1: new Gauge($("gauge-psm1"), { label: "PSM1 · right instrument", ...gaugeOpts }),
 };
+const sound = new WarningSound({ enabled: false }); // off here by default (the surgeon view's is on): click to hear
+soundControl(soundButton(), sound);
 if (cfg.auth_required && !getToken()) $("card-token").classList.remove("hidden");
 // The 3D scene is loaded from the *other* loopback name (127.0.0.1 <-> localhost): a different site, so
 // Chromium's site isolation renders it in its own process and its WebGL work (software-rendered on a
@@ -173,6 +176,8 @@ function safetyTick() {
   for (const key of ["psm1", "psm2"]) {
     gauges[key].show(s.readings[key].mm, s.readings[key].reason);
     gaugeState[key] = s.readings[key];
+    gauges[key].showContact(s.readings[key].mm === null ? null : telemetry.frame && telemetry.frame[key].contact);
+    sound.update(key, s.readings[key].mm, contactLevel(telemetry.frame, key, s.readings[key]));
   }
   for (const side of ["left", "right"]) {
     eyes[side].classList.toggle("stale", !s.sides[side].fresh);
@@ -319,6 +324,9 @@ $("btn-token").addEventListener("click", () => {
 // ---------------------------------------------------------------------------------- for tests
 window.safearStats = {
   page: "operator",
+  get sound() {
+    return sound.state();
+  },
   get fps() {
     return video.fps();
   },

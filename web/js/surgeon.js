@@ -8,6 +8,7 @@ import { TelemetryStream } from "./telemetry.js";
 import { Gauge } from "./gauges.js";
 import { gaugeReading } from "./safety.js";
 import { PaintSync } from "./paint.js";
+import { WarningSound, contactLevel, soundButton, soundControl } from "./sound.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -33,6 +34,8 @@ const gaugeOpts = {
   scaleMm: cfg.gauge.scale_mm, riskMm: cfg.gauge.risk_mm, warnMm: cfg.gauge.warn_mm, dangerMm: cfg.gauge.danger_mm,
   imageShowsValue: true,
 };
+const sound = new WarningSound({ enabled: true }); // on by default here; starts with the first gesture
+soundControl(soundButton(), sound);
 const figures = { left: $("eye-left"), right: $("eye-right") };
 const gauges = [];
 for (const fig of Object.values(figures)) {
@@ -112,6 +115,7 @@ function safetyTick() {
   readings.psm1 = s.readings.psm1;
   readings.psm2 = s.readings.psm2;
   for (const { key, g } of gauges) g.show(readings[key].mm, readings[key].reason);
+  for (const k of ["psm1", "psm2"]) sound.update(k, readings[k].mm, control ? "control" : contactLevel(telemetry.frame, k, readings[k]));
   const figureFor = (side) => (stereo ? figures[side] : figures.left);
   for (const [side, st] of Object.entries(s.sides)) {
     const fig = figureFor(side);
@@ -178,6 +182,9 @@ window.safearStats = {
   },
   get gauges() {
     return { psm1: readings.psm1, psm2: readings.psm2, hidden: control };
+  },
+  get sound() {
+    return sound.state();
   },
   get stale() {
     return Object.fromEntries(activeSides().map((s) => [s, (stereo ? figures[s] : figures.left).classList.contains("stale")]));

@@ -1,0 +1,123 @@
+"""Warning lead time and false alarms (pipeline/evaluation/contact_eval.py) on hand-made traces with known
+answers, and on a short simulated run of the whole pipeline."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.distance.contact import ContactConfig
+from pipeline.evaluation.contact_eval import (
+    ContactSample,
+    evaluate_rules,
+    format_table,
+    score_trace,
+    true_contacts,
+)
+from pipeline.types import InstrumentDistance
+
+FPS = 30.0
+
+
+def _t(seconds: float) -> np.ndarray:
+    return np.arange(int(round(seconds * FPS))) / FPS
+
+
+class TestScoreTrace:
+    def test_lead_time_and_false_alarm_known_answers(self):
+        t = _t(10.0)
+        d = np.full(t.size, 0.02)
+        d[(t >= 2.0) & (t < 3.5)] = 0.003          # one true contact: 1.5 s under 5 mm, onset at 2.0 s
+        warn = ((t >= 1.5) & (t < 3.6)) | ((t >= 6.0) & (t < 6.2))  # 500 ms ahead, and one at 2 cm
+        s = score_trace(t, d, warn)
+        assert s.contacts == 1 and s.missed == 0
+        assert s.lead_ms == [pytest.approx(500.0)]
+        assert s.false_alarms == 1
+        assert s.minutes == pytest.approx(t[-1] / 60) and s.false_alarms_per_min == pytest.approx(60 / t[-1])
+
+    def test_contact_without_warning_at_onset_is_missed(self):
+        t = _t(5.0)
+        d = np.where((t >= 1.0) & (t < 2.5), 0.002, 0.02)
+        s = score_trace(t, d, (t >= 1.2) & (t < 2.5))  # came on 200 ms late
+        assert (s.contacts, s.missed, s.lead_ms, s.false_alarms) == (1, 1, [], 0)
+
+    def test_n_c_rule_one_second_and_brief_touches(self):
+        t = _t(6.0)
+        d = np.full(t.size, 0.02)
+        d[30:59] = 0.004   # 29 frames = 0.967 s: not an N_c contact
+        d[90:120] = 0.004  # 30 frames = 1.0 s: one
+        assert true_contacts(t, d) == [90]
+        warn = np.zeros(t.size, bool)
+        warn[25:60] = True  # a warning around the brief touch is not a false alarm: it did touch
+        s = score_trace(t, d, warn)
+        assert s.false_alarms == 0 and s.contacts == 1 and s.missed == 1
+        assert score_trace(t, d, warn, min_duration_s=0.0).lead_ms == [pytest.approx(5 / FPS * 1e3)]
+
+    def test_unknown_truth_breaks_a_contact(self):
+        t = _t(4.0)
+        d = np.where((t >= 1.0) & (t < 2.5), 0.002, 0.02)
+        d[50] = np.nan
+        assert true_contacts(t, d) == []
+
+
+def _samples(t, truth, measured, fresh=None):
+    fresh = np.ones(t.size, bool) if fresh is None else fresh
+    far = InstrumentDistance(distance_m=0.05)
+    return [ContactSample(float(ti), bool(fi), InstrumentDistance(distance_m=float(mi)), far, float(di), 0.05)
+            for ti, di, mi, fi in zip(t, truth, measured, fresh)]
+
+
+def test_ttc_rule_warns_earlier_than_distance_only_on_a_fast_approach():
+    """Approach at 3 cm/s to 2 mm, dwell 2 s, retreat; measured = truth + 0.5 mm jitter. Distance only warns
+    when d < 5 mm (~100 ms ahead at best); the TTC rule about t_warn_s ahead."""
+    rng = np.random.default_rng(0)
+    t = _t(8.0)
+    truth = np.clip(0.05 - 0.03 * t, 0.002, None)
+    truth[t > 4.5] = np.minimum(0.002 + 0.03 * (t[t > 4.5] - 4.5), 0.05)
+    measured = truth + rng.normal(0, 0.0005, t.size)
+    cfg = ContactConfig()
+    scores = {s.rule: s for s in evaluate_rules(_samples(t, truth, measured), cfg)}
+    ttc, dist = scores["TTC + distance"], scores["distance only"]
+    assert ttc.contacts == dist.contacts == 1
+    assert ttc.missed == 0 and ttc.lead_ms[0] > 300
+    assert dist.missed == 1 or dist.lead_ms[0] < 150
+    assert ttc.false_alarms == 0
+    table = format_table(list(scores.values()), title="t")
+    assert "TTC + distance" in table and "distance only" in table
+
+
+def test_no_data_never_counts_as_warned():
+    t = _t(4.0)
+    truth = np.where((t >= 1.0) & (t < 3.0), 0.002, 0.03)
+    fresh = ~((t >= 0.5) & (t < 1.5))  # stale across the onset
+    scores = {s.rule: s for s in evaluate_rules(_samples(t, truth, truth, fresh), ContactConfig())}
+    assert all(s.missed == s.contacts == 1 for s in scores.values())
+
+
+SHARED = Path(__file__).resolve().parents[2] / ".." / "shared"
+
+
+def test_short_simulated_run_warns_before_a_close_pass(cfg):
+    """40 frames of the whole pipeline around the simulator's first PSM1 close pass under 5 mm (frame ~3520):
+    every FrameResult carries both instruments' contact states, and the TTC rule is on at the pass."""
+    from pipeline.evaluation.contact_eval import run_sim_contact_eval
+
+    samples, start = run_sim_contact_eval(cfg, frames=40, start_frame=3495, progress=False)
+    assert start == 3495 and len(samples) == 40
+    t = np.array([s.stamp_s for s in samples])
+    truth = np.array([s.true_psm1_m for s in samples])
+    assert (truth < 0.005).any(), "the simulated task changed: no close pass in this window"
+    measured = np.array([s.psm1.distance_m for s in samples])
+    assert np.isfinite(measured).mean() > 0.9
+    # registration + capsule distance track the truth within a few mm here
+    assert np.nanmedian(np.abs(measured - truth)) < 0.003
+    scores = {s.rule: s for s in evaluate_rules(samples, cfg.contact, min_duration_s=0.0)}
+    assert scores["TTC + distance"].missed == 0
+    assert scores["TTC + distance"].contacts >= 1
+    ttc_lead = scores["TTC + distance"].lead_ms[0]
+    dist = scores["distance only"]
+    assert dist.missed == dist.contacts or ttc_lead >= dist.lead_ms[0]
+    assert not math.isnan(ttc_lead)
