@@ -1,7 +1,8 @@
 """The contact line under each gauge in the overlay: time to contact and the warning state.
 
 A strip as wide as the gauge panel, just below it:
-- warning: red strip, "WARNING TTC 0.4 s" (or "WARNING < 0.5 cm" when the distance rule fired);
+- warning: red strip, "WARNING TTC 0.4 s" ("WARNING < 0.5 cm" when the distance rule fired, "WARNING" while
+  the hysteresis holds it);
 - clear: dark strip, "TTC 1.8 s" while closing, "TTC -" otherwise;
 - NO DATA (distance unknown or stale): grey strip, "TTC NO DATA" - never a number, never the clear look.
 """
@@ -25,8 +26,10 @@ def contact_text(state: ContactState | None, *, danger_m: float = 0.005) -> tupl
         return "TTC NO DATA", "no_data"
     ttc = "-" if state.ttc_s is None else f"{state.ttc_s:.1f} s" if state.ttc_s < 10 else "> 10 s"
     if state.level == "warning":
-        if state.reason == "distance" or state.ttc_s is None:
+        if state.reason == "distance":
             return f"WARNING < {danger_m * 100:.1f} cm", "warning"
+        if state.ttc_s is None:  # held on by the hysteresis
+            return "WARNING", "warning"
         return f"WARNING TTC {ttc}", "warning"
     return f"TTC {ttc}", "clear"
 
@@ -38,7 +41,7 @@ def draw_contact_badge(
     x, y, w, h = rect
     H, W = image.shape[:2]
     text, kind = contact_text(state, danger_m=danger_m)
-    sh = max(12, h // 4)
+    sh = max(12, h // 5)
     y0, y1 = min(H, y + h + 2), min(H, y + h + 2 + sh)
     x0, x1 = max(0, x), min(W, x + w)
     if y1 <= y0 or x1 <= x0:
@@ -52,5 +55,8 @@ def draw_contact_badge(
         colour = _GREY if kind == "no_data" else _WHITE
     fs = 0.4 * sh / 14.0
     (tw, th), _ = cv2.getTextSize(text, _FONT, fs, 1)
+    if tw > (x1 - x0) - 6:  # fit the panel's width
+        fs *= ((x1 - x0) - 6) / tw
+        (tw, th), _ = cv2.getTextSize(text, _FONT, fs, 1)
     cv2.putText(image, text, (x0 + max(2, (x1 - x0 - tw) // 2), y0 + (sh + th) // 2), _FONT, fs, colour, 1,
                 cv2.LINE_AA)

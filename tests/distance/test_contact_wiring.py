@@ -69,6 +69,7 @@ class TestOverlay:
         assert contact_text(None) == ("TTC NO DATA", "no_data")
         assert contact_text(ContactState("warning", "ttc", 0.44, 0.01, 0.02)) == ("WARNING TTC 0.4 s", "warning")
         assert contact_text(ContactState("warning", "distance", None, 0.003, 0.0))[0] == "WARNING < 0.5 cm"
+        assert contact_text(ContactState("warning", "hold", None, 0.006, 0.0))[0] == "WARNING"
         assert contact_text(ContactState("clear", "", None, 0.03, 0.0)) == ("TTC -", "clear")
 
 
