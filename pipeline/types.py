@@ -12,8 +12,12 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from pipeline.distance.contact import ContactState
 
 
 class Status(enum.IntFlag):
@@ -199,6 +203,9 @@ class FrameResult:
     """(h, w) float32, rect_lcam z in m; NaN invalid."""
     messages: list[str] = field(default_factory=list)
     truth: FrameTruth | None = None
+    contact_psm1: ContactState | None = None
+    contact_psm2: ContactState | None = None
+    """Time to contact and warning state per instrument (pipeline/distance/contact.py); None: not computed."""
     stamp_ns: int | None = None
     """Capture time of the input, int ns: the source's ``StereoFrame.stamp_ns`` unchanged (``stamp_s`` rounded
     to ns when not given)."""

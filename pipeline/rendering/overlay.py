@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict
 from pipeline.geometry.calibration import RectifiedStereo
 from pipeline.geometry.transforms import transform_points
 from pipeline.registration.preop import PreopModel
+from pipeline.rendering.contact_badge import draw_contact_badge
 from pipeline.rendering.gauges import GaugePainter, distance_colour
 from pipeline.types import InstrumentDistance, Status, uncalibrated_arms
 
@@ -343,6 +344,7 @@ class OverlayRenderer:
         show_model: bool = True,
         show_gauges: bool = True,
         executor: Executor | None = None,
+        contact: tuple | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Render one frame.
 
@@ -355,6 +357,8 @@ class OverlayRenderer:
                 gauges UNCALIBRATED, ``HAND_HAND_UNCALIBRATED`` PSM1's (the right one).
             executor: when given, the right eye is drawn on it while the calling thread draws the left (the
                 rasteriser is numpy, which releases the GIL inside its array operations).
+            contact: (PSM1, PSM2) ``ContactState`` (pipeline/distance/contact.py): a TTC / warning strip under
+                each gauge (pipeline/rendering/contact_badge.py); None draws none.
         Returns:
             (left, right) new BGR uint8 images with the model, gauges and NO DATA marks.
         """
@@ -384,8 +388,14 @@ class OverlayRenderer:
                     x, y, _, _ = self.gauge_rect(side)
                     value = d.distance_m if d is not None else float("nan")
                     self.gauge_painter(side).draw(img, (x, y), value, no_data=stale)
+                    badge_rect = self.gauge_rect(side)
                     if uncalibrated["psm2" if side == "left" else "psm1"]:
                         self._draw_uncalibrated(img, side)
+                        bx, by, bw, bh = badge_rect  # the contact strip goes below the UNCALIBRATED tag
+                        badge_rect = (bx, by, bw, bh + self.uncalibrated_rect(side)[3])
+                    if contact is not None:
+                        draw_contact_badge(img, badge_rect, None if stale else
+                                           contact[0 if side == "right" else 1], danger_m=self.cfg.danger_m)
             if banner is not None:
                 self._banner(img, banner, y_frac=0.08, colour=(0, 200, 255), big=False)
             if stale:

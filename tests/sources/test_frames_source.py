@@ -101,7 +101,7 @@ def _kin_row(seq: int, *, nan: bool = False) -> dict:
             for j in range(4):
                 row[f"{arm}_T_ecm_tip_{i}{j}"] = float(T[i, j])
         for a, v in zip("xyz", (x, 0.0, 0.0)):
-            row[f"{arm}_rcm_ecm_{a}"] = v
+            row[f"{arm}_rcm_ecm_{a}_m"] = v  # the column rule (docs/dataset.md)
         row[f"{arm}_stamp_s"] = seq * 0.1
     if nan:
         row["psm2_T_ecm_tip_03"] = float("nan")
