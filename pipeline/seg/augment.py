@@ -93,7 +93,29 @@ def _randomizable_map():
 _Map, _Rand = _randomizable_map()
 
 
-class RandSpecularHighlightsd(_Rand, _Map):
+class _RandBlendd(_Rand, _Map):
+    """Shared ``__call__`` of the photometric blends below: draw once per sample (from the first image's size),
+    then blend every image key by the draw's (H, W) weight (``weight``, ``blend``); labels are untouched."""
+
+    def weight(self, shape: tuple[int, int]) -> np.ndarray:
+        raise NotImplementedError
+
+    def blend(self, img: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def __call__(self, data):
+        d = dict(data)
+        first = _as_numpy(d[self.keys[0]])
+        self.randomize(first.shape[1:])
+        if not self._do_transform:
+            return d
+        w = self.weight(first.shape[1:])[None]
+        for k in self.key_iterator(d):
+            d[k] = self.blend(_as_numpy(d[k]).astype(np.float32), w)
+        return d
+
+
+class RandSpecularHighlightsd(_RandBlendd):
     """Specular highlights: saturated, white, elliptical spots with a soft rim, as wet tissue reflects the
     endoscope's light. Changes ``keys`` images (C, H, W) 0..255 only; labels are untouched (a highlight on the
     vessel is still vessel).
@@ -137,20 +159,13 @@ class RandSpecularHighlightsd(_Rand, _Map):
             out = np.maximum(out, np.exp(-np.maximum(r2 - 0.36, 0.0) * 2.5))
         return out
 
-    def __call__(self, data):
-        d = dict(data)
-        first = _as_numpy(d[self.keys[0]])
-        self.randomize(first.shape[1:])
-        if not self._do_transform:
-            return d
-        al = self.alpha(first.shape[1:])[None]
-        for k in self.key_iterator(d):
-            img = _as_numpy(d[k]).astype(np.float32)
-            d[k] = img * (1.0 - al) + 255.0 * al
-        return d
+    weight = alpha
+
+    def blend(self, img: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        return img * (1.0 - weight) + 255.0 * weight
 
 
-class RandSmokeHazed(_Rand, _Map):
+class RandSmokeHazed(_RandBlendd):
     """Smoke-like haze (electrocautery): a smooth random density field blends each pixel towards a pale grey,
     then a slight blur (smoke scatters light). Image keys (C, H, W) 0..255 only.
 
@@ -183,18 +198,11 @@ class RandSmokeHazed(_Rand, _Map):
         f = (f - f.min()) / max(float(f.max() - f.min()), 1e-6)
         return (self._peak * (0.4 + 0.6 * f)).astype(np.float32)
 
-    def __call__(self, data):
-        d = dict(data)
-        first = _as_numpy(d[self.keys[0]])
-        self.randomize(first.shape[1:])
-        if not self._do_transform:
-            return d
-        den = self.field(first.shape[1:])[None]
-        for k in self.key_iterator(d):
-            img = _as_numpy(d[k]).astype(np.float32)
-            img = img * (1.0 - den) + self._grey[: img.shape[0], None, None] * den
-            d[k] = np.stack([cv2.GaussianBlur(c, (0, 0), self._sigma) for c in img])
-        return d
+    weight = field
+
+    def blend(self, img: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        img = img * (1.0 - weight) + self._grey[: img.shape[0], None, None] * weight
+        return np.stack([cv2.GaussianBlur(c, (0, 0), self._sigma) for c in img])
 
 
 class NormaliseImaged(_Map):
