@@ -27,7 +27,13 @@ def test_surgeon_view_sound_graph(browser, fake_console):
         if s["context"] != "running":  # ...but the browser waits for a gesture, and the page says so
             assert s["running"] is False and s["label"]["kind"] == "blocked"
             assert "click to enable" in button.inner_text()
-        button.click()
+            button.click()
+        # Headless Chromium sometimes lets the context run without a gesture (its autoplay heuristics): then
+        # the button said "sound on" before the click, and the click muted, as shown. Unmute to go on.
+        wait_js(page, "window.safearStats.sound.context === 'running'", 5.0)
+        if not _sound(page)["enabled"]:
+            assert button.get_attribute("data-state") == "muted"
+            button.click()
         s = wait_js(page, "window.safearStats.sound.running && window.safearStats.sound", 5.0)
         assert s["context"] == "running" and s["label"]["kind"] == "on" and s["master"] == 1
         assert button.get_attribute("data-state") == "on" and "sound on" in button.inner_text()
