@@ -21,10 +21,8 @@ from starlette.routing import Mount, WebSocketRoute
 from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
-from console_fakes import fake_factories
 from server.app import create_app
 from server.auth import SESSION_COOKIE, AuthPolicy, Role, make_policy, redact_secrets
-from server.engine import PerceptionLoop
 
 OP, CO, VI = "op-tok-7f3a9c1e55d2", "co-tok-2b8e4d6a913f", "vi-tok-c4e1a7b3d905"
 DB_PASSWORD = "pg-pw-9d1c3e5a7b"
@@ -42,14 +40,9 @@ def secret_cfg(cfg):
 
 
 @pytest.fixture
-def fake_loop(cfg):
-    src_f, pipe_f, _ = fake_factories()
-    lp = PerceptionLoop(cfg, "fake:30", source_factory=src_f, pipeline_factory=pipe_f).start()
-    deadline = time.time() + 5
-    while lp.latest is None and time.time() < deadline:
-        time.sleep(0.01)
-    yield lp
-    lp.stop()
+def fake_loop(loop):
+    """The fake-pipeline loop of tests/server/conftest.py (frames flowing)."""
+    return loop
 
 
 @pytest.fixture
