@@ -126,6 +126,9 @@ class LabelsConfig(BaseModel):
     """``seg train --device`` of the fine-tune: "" = CUDA when present, else CPU."""
     pool_frames: int = 48
     """Frames kept for "suggest" (the most unlike each other of those the console has shown)."""
+    pool_every_s: float = Field(default=0.5, ge=0.0)
+    """Once the pool is full, a shown frame is weighed against it at most this often, s (0 = every frame):
+    consecutive camera frames are near duplicates, and weighing every one cost ~10 % of the console's CPU."""
 
 
 class IgtlConfig(BaseModel):

@@ -8,8 +8,9 @@ labelling and the pool of frames "suggest" chooses from:
   start), the source spec, frame id and times. Kept in memory (the last 32) until saved.
 - **pool**: an observer of the loop keeps up to ``[labels] pool_frames`` frames the console has shown, the most
   unlike each other (a new frame replaces the pool's most redundant one when it is farther from the pool than
-  that one), with their embeddings (``pipeline/tools/label/suggest.py``). "Suggest" ranks them by distance to
-  the labelled frames.
+  that one), with their embeddings (``pipeline/tools/label/suggest.py``); once full, it weighs a new frame at
+  most every ``[labels] pool_every_s`` (30 near-duplicate frames a second cost ~10 % of the console's CPU).
+  "Suggest" ranks them by distance to the labelled frames.
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ class LabelService:
         self.captures: collections.OrderedDict[str, Capture] = collections.OrderedDict()
         self.pool: list[Capture] = []
         self._pool_seen: set[tuple[str | None, int]] = set()
+        self._pool_weighed_s = -np.inf
+        """Monotonic time of the last full-pool replacement check (``[labels] pool_every_s``)."""
         self._embeddings: dict[str, np.ndarray] = {}
         self.startup_note: str | None = None
         if hasattr(loop, "add_observer"):
@@ -121,6 +124,10 @@ class LabelService:
         ident = (source, int(getattr(result, "seq", 0)))
         if ident in self._pool_seen:
             return
+        limit = max(1, int(self.settings.pool_frames))
+        now = time.monotonic()
+        if len(self.pool) >= limit and now - self._pool_weighed_s < float(self.settings.pool_every_s):
+            return
         cap = _capture_from(result, source, time.time())
         if cap is None:
             return
@@ -128,10 +135,12 @@ class LabelService:
             self._pool_seen.add(ident)
             if len(self._pool_seen) > 100_000:
                 self._pool_seen.clear()
-            limit = max(1, int(self.settings.pool_frames))
             if len(self.pool) < limit:
                 self.pool.append(cap)
+                if len(self.pool) == limit:
+                    self._pool_weighed_s = now
                 return
+            self._pool_weighed_s = now
             emb = np.stack([c.embedding for c in self.pool])
             d = distances(emb, emb)
             np.fill_diagonal(d, np.inf)
