@@ -162,6 +162,41 @@ class Perceived:
             return None
 
 
+PERCEPTION_FLAGS = (Status.EMPTY_MASK | Status.FEW_POINTS | Status.TRACKING_LOST | Status.GLOBAL_REGISTRATION
+                    | Status.STAGE_ERROR)
+"""The flags of stages 2-5 that a ``Perception`` hands on to the frames presented with it."""
+
+
+@dataclass(frozen=True)
+class Perception:
+    """What stages 2-5 (``Pipeline.perceive`` + ``Pipeline.track``) made of one frame: the registration and the
+    vessel cloud that ``Pipeline.present`` measures later camera frames against (``safear serve``). Shared
+    read-only between the perception thread that makes it and the presenter that reads it."""
+
+    seq: int
+    """Source frame number of the perceived frame."""
+    stamp_s: float
+    """Capture time of the perceived frame, s (source clock): a presented frame's registration age is its own
+    ``stamp_s`` minus this."""
+    registration: RegistrationState
+    tracking: bool
+    """The registrar's pose was current after this frame (``Registrar.tracking``)."""
+    cloud: np.ndarray | None = None
+    """(N, 3) float32 m, ecm: the reconstructed vessel points."""
+    mask: np.ndarray | None = None
+    disparity: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    status: Status = Status.OK
+    """``PERCEPTION_FLAGS`` of the perceived frame."""
+    messages: tuple[str, ...] = ()
+    stage_ms: dict[str, float] = field(default_factory=dict)
+    """segmentation, disparity, reconstruction, registration ms (wall, on the perception thread)."""
+    wall_ms: float = 0.0
+    """Wall time of stages 2-5 (and stage 1, when the frame was rectified for perception alone), ms."""
+    done_wall_s: float = 0.0
+    """``time.time()`` when it was ready."""
+
+
 class Pipeline:
     """The paper's Fig. 1 as one callable: stereo frame + kinematics in, distances and overlays out."""
 
@@ -209,6 +244,7 @@ class Pipeline:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-worker") if concurrent else None
         self._pool_pid = os.getpid()  # a forked child has no worker thread: it makes its own pool
         self._streaming = False
+        self._presenting = False  # set by ``present``: the presenter and the perception thread share the cores
         # Registration state lives in one place, the Registrar (its pose, mode, tracking and pending request).
 
     def device_report(self) -> dict[str, str]:
@@ -259,10 +295,10 @@ class Pipeline:
             return None, (time.perf_counter() - t0) * 1e3, f"segmentation: {type(exc).__name__}: {exc}"
 
     def _worker(self) -> ThreadPoolExecutor | None:
-        """The worker thread for the second eye / segmentation, or None: inside ``stream`` the two halves of
-        consecutive frames already keep both cores busy, and a third thread only contends (measured at
-        960x540 on 2 cores: 32.0 fps without it, 29.7 with it)."""
-        return None if self._streaming else self._pool
+        """The worker thread for the second eye / segmentation, or None: inside ``stream`` (and once ``present``
+        runs beside a perception thread) the two threads already keep both cores busy, and a third thread only
+        contends (measured at 960x540 on 2 cores: 32.0 fps without it, 29.7 with it)."""
+        return None if self._streaming or self._presenting else self._pool
 
     def _deferred_refine(self) -> bool:
         # An estimator that can defer its sub-pixel refinement (SGBM) refines only the vessel mask's pixels, the
@@ -343,14 +379,15 @@ class Pipeline:
         finally:
             self._streaming = False
 
-    def perceive(self, frame: StereoFrame) -> Perceived:
-        """Stages 1-4 (preprocess, segmentation, disparity, reconstruction); stateless between frames."""
+    def preprocess(self, frame: StereoFrame, *, rectified: tuple[np.ndarray, np.ndarray] | None = None) -> Perceived:
+        """Stage 1 alone (rectify + resize) and the frame's input flags; ``rectified``: the frame's rectified
+        (left, right) pair, already made (by ``present``), so it is not rectified twice. Stateless."""
         if self._pool is not None and self._pool_pid != os.getpid():
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="safear-worker")
             self._pool_pid = os.getpid()
         t_start = time.perf_counter()
         per = Perceived(frame=frame, timer=_StageTimer(), status=self.uncalibrated)
-        timer, guarded = per.timer, per.guarded
+        timer = per.timer
         if frame.stale:
             per.status |= Status.STALE
         if frame.left is None:
@@ -359,7 +396,9 @@ class Pipeline:
             per.status |= Status.RIGHT_MISSING
 
         # 1. preprocessing (rectify + resize)
-        if frame.left is not None and frame.right is not None:
+        if rectified is not None:
+            per.rect_left, per.rect_right = rectified
+        elif frame.left is not None and frame.right is not None:
             try:
                 with timer("preprocess"):
                     per.rect_left, per.rect_right = self.rectifier(frame.left, frame.right, executor=self._worker())
@@ -369,6 +408,15 @@ class Pipeline:
             except Exception as exc:
                 per.status |= Status.STAGE_ERROR
                 per.messages.append(f"preprocess: {type(exc).__name__}: {exc}")
+        per.wall_ms = (time.perf_counter() - t_start) * 1e3
+        return per
+
+    def perceive(self, frame: StereoFrame, *, rectified: tuple[np.ndarray, np.ndarray] | None = None) -> Perceived:
+        """Stages 1-4 (preprocess, segmentation, disparity, reconstruction); stateless between frames.
+        ``rectified``: the frame's rectified pair when it was already made (``preprocess``)."""
+        t_start = time.perf_counter()
+        per = self.preprocess(frame, rectified=rectified)
+        guarded = per.guarded
 
         # 2-4. disparity (its search range first, at start and after re-register), segmentation, reprojection
         if per.rect_left is not None and self._range_due.is_set():
@@ -394,24 +442,94 @@ class Pipeline:
         """Stages 5-7 (registration, distance, rendering) of a ``perceive``d frame; frames must be finished in
         order (registration tracks from one frame to the next)."""
         t_start = time.perf_counter()
-        frame, timer, messages, guarded = per.frame, per.timer, per.messages, per.guarded
+        reg = self._register(per)
+        result = self._present_stages(per, reg=reg, tracking=self._tracking, t_start=t_start)
+        result.perception_seq, result.perception_age_s = per.frame.seq, 0.0  # stages 2-5 ran on this very frame
+        return result
 
+    def track(self, per: Perceived) -> Perception:
+        """Stage 5 (registration: global / ICP) of a ``perceive``d frame, for ``present``: the registration and
+        the cloud later frames are measured against. Frames must be tracked in order, on one thread. A frame
+        with missing, corrupt or stale inputs should not be tracked (``safear serve`` perceives only frames
+        whose ``preprocess`` set none of ``INPUT_MISSING``): its capture time would pass for a fresh
+        registration."""
+        t_start = time.perf_counter()
+        reg = self._register(per)
+        ms = per.timer.ms
+        return Perception(
+            seq=per.frame.seq, stamp_s=float(per.frame.stamp_s), registration=reg, tracking=self._tracking,
+            cloud=per.cloud, mask=per.mask, disparity=per.disparity, depth=per.depth,
+            status=per.status & PERCEPTION_FLAGS, messages=tuple(per.messages),
+            stage_ms={k: ms.get(k, 0.0) for k in ("segmentation", "disparity", "reconstruction", "registration")},
+            wall_ms=per.wall_ms + (time.perf_counter() - t_start) * 1e3, done_wall_s=time.time(),
+        )
+
+    def present(self, frame: StereoFrame, *, perception: Perception | None,
+                pre: Perceived | None = None) -> FrameResult:
+        """Every camera frame in ``safear serve``: stage 1 (rectify; or ``pre``, this frame's ``preprocess``), then
+        stages 6-7 - this frame's kinematics against ``perception``'s registration and cloud (the newest
+        ``track`` result), the contact monitor, the overlays - in the same code as ``finish``.
+
+        ``perception`` older than ``[overlay] stale_after_s`` (this frame's capture time minus the perceived
+        frame's), from a later frame, or None (nothing perceived yet) flags ``REGISTRATION_STALE``: both
+        distances NO DATA (``pipeline.types.gauge_shown``), the overlay stale, the contact monitor no_data.
+        ``FrameResult.perception_age_s`` / ``perception_seq`` say which perception the frame used. The contact
+        monitor sees every presented frame, so ``present`` (like ``finish``) must be called in frame order on one
+        thread; ``track`` runs on another."""
+        t_start = time.perf_counter()
+        self._presenting = True
+        per = pre if pre is not None else self.preprocess(frame)
+        age = float("nan")
+        if perception is None:
+            reg, tracking = RegistrationState(), False
+            per.status |= Status.REGISTRATION_STALE
+            per.messages.append("registration: none yet (the first frame is being perceived)")
+        else:
+            reg, tracking = perception.registration, perception.tracking
+            age = float(frame.stamp_s) - perception.stamp_s
+            limit = self.cfg.overlay.stale_after_s
+            if not (0.0 <= age <= limit):  # NaN, older than the limit, or from a later frame (a clock jump)
+                per.status |= Status.REGISTRATION_STALE
+                per.messages.append(f"registration: {age * 1e3:.0f} ms old (over {limit * 1e3:.0f} ms): NO DATA")
+            per.status |= perception.status & PERCEPTION_FLAGS
+            per.messages.extend(perception.messages)
+            per.cloud = perception.cloud
+            if perception.seq == frame.seq and perception.stamp_s == frame.stamp_s:  # per-pixel maps: this frame's
+                per.mask, per.disparity, per.depth = perception.mask, perception.disparity, perception.depth
+            per.timer.ms.update(perception.stage_ms)
+        result = self._present_stages(per, reg=reg, tracking=tracking, t_start=t_start,
+                                      skip_ms=per.wall_ms if pre is None else 0.0)
+        result.perception_seq = None if perception is None else perception.seq
+        result.perception_age_s = age
+        return result
+
+    def _register(self, per: Perceived) -> RegistrationState:
+        """Stage 5 on a perceived frame (the one holder of registration state: ``Registrar``); sets FEW_POINTS,
+        GLOBAL_REGISTRATION, TRACKING_LOST."""
         cloud_ok = per.cloud is not None and len(per.cloud) >= self.cfg.registration.min_points
         if per.rect_left is not None and not cloud_ok and not (per.status & Status.EMPTY_MASK):
             per.status |= Status.FEW_POINTS
 
         # 5. registration (global once / on request / after loss, ICP every frame)
-        if self.registrar is None:
-            per.status |= Status.PREOP_MISSING
-            if self.preop_error is not None:
-                messages.append(f"preop: {self.preop_error}")
-        elif cloud_ok:
-            guarded("registration", lambda: self.registrar(per.cloud))  # a failed call leaves its state as it was
+        if self.registrar is not None and cloud_ok:
+            per.guarded("registration", lambda: self.registrar(per.cloud))  # a failed call leaves its state as it was
         reg = self.registrar.state if self.registrar is not None else RegistrationState()
         if reg.mode == "global":
             per.status |= Status.GLOBAL_REGISTRATION
         if reg.mode == "lost":
             per.status |= Status.TRACKING_LOST
+        return reg
+
+    def _present_stages(self, per: Perceived, *, reg: RegistrationState, tracking: bool, t_start: float,
+                        skip_ms: float = 0.0) -> FrameResult:
+        """Stages 6-7 (distances, contact, rendering) and the ``FrameResult``: the one code ``finish`` (after
+        registering this frame) and ``present`` (with the newest perception's registration) share. ``t_start``:
+        when the caller started; ``skip_ms`` of ``per.wall_ms`` that already lie after it."""
+        frame, timer, messages, guarded = per.frame, per.timer, per.messages, per.guarded
+        if self.registrar is None:
+            per.status |= Status.PREOP_MISSING
+            if self.preop_error is not None:
+                messages.append(f"preop: {self.preop_error}")
 
         # 6. distances (PSM1 through the hand-hand transform)
         psm1 = InstrumentDistance()
@@ -429,11 +547,11 @@ class Pipeline:
             if not (per.status & Status.PSM1_KINEMATICS_MISSING) and not refused.get("psm1"):
                 psm1 = guarded("distance", lambda: self._distance(
                     *correct_psm1(self.calibration.T_psm2_psm1, frame.psm1), per.cloud, reg, arm="psm1",
-                    kin=frame.psm1)) or psm1
+                    kin=frame.psm1, tracking=tracking)) or psm1
             if not (per.status & Status.PSM2_KINEMATICS_MISSING) and not refused.get("psm2"):
                 kin = frame.psm2
                 psm2 = guarded("distance", lambda: self._distance(kin.tip_ecm, kin.rcm_ecm, per.cloud, reg,
-                                                                  arm="psm2", kin=kin)) or psm2
+                                                                  arm="psm2", kin=kin, tracking=tracking)) or psm2
 
         # 6b. time to contact and warning state (NO DATA when the distance is unknown or the inputs stale)
         contact = self.contact(frame.stamp_s, psm1, psm2, fresh=not (per.status & INPUT_MISSING))
@@ -451,7 +569,7 @@ class Pipeline:
                     "rendering",
                     lambda: self.renderer(
                         left_img, right_img,
-                        T_ecm_preop=reg.T_ecm_preop if self._tracking or reg.mode == "lost" else None,
+                        T_ecm_preop=reg.T_ecm_preop if tracking or reg.mode == "lost" else None,
                         psm1=psm1, psm2=psm2,
                         stale=bool(per.status & INPUT_MISSING),
                         status=per.status,
@@ -464,7 +582,7 @@ class Pipeline:
             if overlay_left is None:
                 overlay_left, overlay_right = left_img, right_img
 
-        timer.ms["total"] = per.wall_ms + (time.perf_counter() - t_start) * 1e3
+        timer.ms["total"] = per.wall_ms - skip_ms + (time.perf_counter() - t_start) * 1e3
         stage_ms = {name: timer.ms.get(name, 0.0) for name in STAGES}
         stage_ms["total"] = timer.ms["total"]
         return FrameResult(
@@ -501,13 +619,13 @@ class Pipeline:
         per.messages.append(sr.describe())
 
     def _distance(self, tip: np.ndarray, rcm: np.ndarray, cloud: np.ndarray | None, reg: RegistrationState, *,
-                  arm: str, kin: Any):
+                  arm: str, kin: Any, tracking: bool):
         R_fix = np.asarray(self.calibration.T_psm2_psm1, float)[:3, :3] if arm == "psm1" else None
         return self.tools(
             arm, kin, tip, rcm, R_fix=R_fix,
             cloud_ecm=cloud if cloud is not None and len(cloud) else None,
             T_ecm_preop=reg.T_ecm_preop,
-            tracking_ok=self._tracking,
+            tracking_ok=tracking,
         )
 
     @property

@@ -43,6 +43,11 @@ class Status(enum.IntFlag):
     HAND_HAND_UNCALIBRATED = enum.auto()
     """No hand-hand calibration (``T_psm2_psm1``) was given: PSM1 is used as reported, so its distance (the
     right gauge) is uncalibrated (labelled, or NO DATA under "refuse")."""
+    REGISTRATION_STALE = enum.auto()
+    """The registration and vessel cloud this frame's distances used came from a frame captured more than
+    ``[overlay] stale_after_s`` earlier (or none exists yet): ``safear serve``'s presenter runs every camera frame
+    against the newest perception result (``Pipeline.present``), which may lag; its distances are NO DATA.
+    (Appended last: the stored ``status_code`` of the other flags keeps its bits.)"""
 
     def names(self) -> list[str]:
         return [f.name for f in Status if f and f in self and f.name]
@@ -52,9 +57,11 @@ UNCALIBRATED = Status.HAND_EYE_UNCALIBRATED | Status.HAND_HAND_UNCALIBRATED
 """The calibration flags: set on every frame of a pipeline whose calibration lacks that part."""
 
 
-INPUT_MISSING = Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT | Status.STALE
+INPUT_MISSING = (Status.LEFT_MISSING | Status.RIGHT_MISSING | Status.FRAME_CORRUPT | Status.STALE
+                 | Status.REGISTRATION_STALE)
 """Flags under which both gauges show NO DATA (a distance is never shown for a frame with missing, corrupt or
-stale inputs), whatever distance the pipeline computed; the overlay draws its model as stale under them."""
+stale inputs, a stale registration among them), whatever distance the pipeline computed; the overlay draws its
+model as stale under them and the contact monitor reports no_data."""
 KINEMATICS_MISSING: dict[str, Status] = {
     "psm1": Status.PSM1_KINEMATICS_MISSING,
     "psm2": Status.PSM2_KINEMATICS_MISSING,
@@ -261,6 +268,13 @@ class FrameResult:
     stamp_ns: int | None = None
     """Capture time of the input, int ns: the source's ``StereoFrame.stamp_ns`` unchanged (``stamp_s`` rounded
     to ns when not given)."""
+    perception_seq: int | None = None
+    """Source frame number whose stages 2-5 (segmentation .. registration) this frame's distances used: its own
+    ``seq`` when the pipeline ran every stage on it (``Pipeline.finish``), an earlier frame's in ``safear serve``
+    (``Pipeline.present``), None when nothing was perceived yet."""
+    perception_age_s: float = 0.0
+    """This frame's capture time minus that frame's, s: the age of the registration and vessel cloud in use (0 for
+    ``finish``; NaN when nothing was perceived yet). Over ``[overlay] stale_after_s``: ``REGISTRATION_STALE``."""
 
     def __post_init__(self) -> None:
         self.stamp_ns = stamp_ns_of(self.stamp_s) if self.stamp_ns is None else int(self.stamp_ns)
