@@ -71,8 +71,15 @@ class ServerConfig(BaseModel):
     closed at once (a page load opens about 10; a flood of 400 a second would starve every viewer)."""
     max_ws_per_client: int = 16
     """Open WebSockets (video, telemetry, 3D) from one client address; more are refused (429) before accept."""
+    present: Literal["every_frame", "perceived"] = "every_frame"
+    """What ``safear serve`` publishes: "every_frame" presents every camera frame (rectify, this frame's
+    kinematics against the newest registration and vessel cloud, contact monitor, overlays: ``Pipeline.present``)
+    while stages 2-5 run on a thread of their own on the newest frame whenever it is free
+    (``server/console/present.py``); a frame whose registration is older than ``[overlay] stale_after_s`` shows
+    NO DATA (``REGISTRATION_STALE``). "perceived": every stage on each published frame (with ``overlap``).
+    ``safear run`` and ``safear bench`` always run every stage per frame."""
     overlap: bool = True
-    """``safear serve`` overlaps stages 1-4 of the next frame with stages 5-7, encoding and publishing of this
+    """``present = "perceived"`` only: ``safear serve`` overlaps stages 1-4 of the next frame with stages 5-7, encoding and publishing of this
     one on a second thread (``server/console/overlap.py``; never more than one frame between the halves, so no frame
     of added latency; docs/console.md "Latency budget"); false runs each frame start to end."""
     source_process: bool = True

@@ -488,7 +488,8 @@ class Pipeline:
             reg, tracking = perception.registration, perception.tracking
             age = float(frame.stamp_s) - perception.stamp_s
             limit = self.cfg.overlay.stale_after_s
-            if not (0.0 <= age <= limit):  # NaN, older than the limit, or from a later frame (a clock jump)
+            # NaN, older than the limit, or from a later frame (a clock jump); 1 us: an epoch stamp's float64 grain
+            if not (-1e-6 <= age <= limit + 1e-6):
                 per.status |= Status.REGISTRATION_STALE
                 per.messages.append(f"registration: {age * 1e3:.0f} ms old (over {limit * 1e3:.0f} ms): NO DATA")
             per.status |= perception.status & PERCEPTION_FLAGS

@@ -8,7 +8,11 @@ Threads:
   continuously (a newer frame replaces an unprocessed one, counted as dropped), sources that make frames on
   request are read just in time for the pipeline (``FeedMode``);
 - the *perception* thread takes the newest frame, runs the pipeline, encodes the JPEGs that some client
-  wants, and publishes a ``FramePacket``; it also carries out source switches;
+  wants, and publishes a ``FramePacket``; it also carries out source switches. With ``[server] present =
+  "every_frame"`` (default) it *presents* every frame (rectify, distances against the newest registration,
+  contact, overlays: ``Pipeline.present``) while a ``Perceiver`` thread runs stages 2-5 on the newest presented
+  frame whenever it is free (``server/console/present.py``); with "perceived" every published frame runs every
+  stage (``overlap``: stages 1-4 of frame n + 1 beside 5-7 of frame n, ``server/console/overlap.py``);
 - each observer (the 3D scene) runs on its own latest-only worker thread.
 
 Clients subscribe with ``PerceptionLoop.subscribe``; each subscription is a one-packet slot plus an asyncio
@@ -34,9 +38,10 @@ from typing import Any, Literal
 import numpy as np
 
 from pipeline.config import SafeARConfig
-from pipeline.types import UNCALIBRATED, FrameResult, Status, StereoFrame
+from pipeline.types import INPUT_MISSING, UNCALIBRATED, FrameResult, Status, StereoFrame
 from server.console.feed import FramePacket, LatestWorker, SourceClock, Subscription
 from server.console.overlap import Finisher, FrameTiming
+from server.console.present import PRESENT_MODES, Perceiver, can_present
 from server.console.wire import STREAMS, calibration_json, finite
 from server.sessions import SessionManager
 
@@ -368,7 +373,11 @@ class PerceptionLoop:
         sessions: the session manager frames are handed to; default one with a ``NullSink``.
         feed: how frames are pulled from the source (``FeedMode``).
         overlap: frame-level overlap (``server/console/overlap.py``: stages 1-4 of frame n + 1 beside stages 5-7 of
-            frame n) for pipelines with ``perceive`` / ``finish``; default ``[server] overlap``.
+            frame n) for pipelines with ``perceive`` / ``finish``; default ``[server] overlap``. Unused while
+            presenting (``present="every_frame"`` and a pipeline that can).
+        present: "every_frame" (present every camera frame, perceive on a thread of its own:
+            ``server/console/present.py``) or "perceived" (every stage on each published frame); default
+            ``[server] present``. Pipelines without ``present`` / ``track`` (test fakes) run as "perceived".
     """
 
     def __init__(
@@ -381,9 +390,14 @@ class PerceptionLoop:
         sessions: SessionManager | None = None,
         feed: FeedMode = "auto",
         overlap: bool | None = None,
+        present: str | None = None,
     ) -> None:
         self.cfg = cfg
+        self.present = str(cfg.server.present if present is None else present)
+        if self.present not in PRESENT_MODES:
+            raise ValueError(f"present must be one of {PRESENT_MODES}, got {self.present!r}")
         self.overlap = bool(cfg.server.overlap if overlap is None else overlap)
+        self._perceiver: Perceiver | None = None
         self._finisher: Finisher | None = None
         self._perceive_s = 0.0
         """Smoothed wall time of stages 1-4 (paces the perception thread against the finisher)."""
@@ -425,6 +439,8 @@ class PerceptionLoop:
         self._stop = False
         if self.overlap and self._finisher is None:
             self._finisher = Finisher()
+        if self.present == "every_frame" and self._perceiver is None:
+            self._perceiver = Perceiver()
         self._thread = threading.Thread(target=self._run, name="safear-perception", daemon=True)
         self._thread.start()
         self.initial_open = self._open(self._initial_spec, log_failure=False)
@@ -443,6 +459,9 @@ class PerceptionLoop:
         if self._finisher is not None:
             self._finisher.stop()
             self._finisher = None
+        if self._perceiver is not None:
+            self._perceiver.stop()
+            self._perceiver = None
         if self._feed is not None:
             self._feed.stop()
             self._feed = None
@@ -652,6 +671,8 @@ class PerceptionLoop:
         old = self._feed
         if self._finisher is not None:
             self._finisher.drain()  # the old pipeline's last frame is published before the switch
+        if self._perceiver is not None:
+            self._perceiver.reset()  # the new pipeline starts with no registration (NO DATA until its first)
         if old is not None:
             self._dropped_before += old.dropped
             self._counters.source_errors += old.errors
@@ -679,8 +700,12 @@ class PerceptionLoop:
             log.exception("context listener failed")
 
     def _process(self, frame: StereoFrame, read_wall_s: float) -> None:
-        """Stages 1-4 here; stages 5-7 and publishing here too, or on the finisher (overlap)."""
+        """Stages 1-4 here; stages 5-7 and publishing here too, or on the finisher (overlap). Presenting
+        (``[server] present = "every_frame"``): ``_present_frame``."""
         pipe = self._pipe
+        if self._perceiver is not None and can_present(pipe):
+            self._present_frame(pipe, frame, read_wall_s)
+            return
         split = callable(getattr(pipe, "perceive", None)) and callable(getattr(pipe, "finish", None))
         timing = FrameTiming(read=read_wall_s)
         try:
@@ -701,6 +726,32 @@ class PerceptionLoop:
         else:
             self._finish(pipe, out, timing)
 
+    def _present_frame(self, pipe: Any, frame: StereoFrame, read_wall_s: float) -> None:
+        """Every frame: rectify, hand the rectified pair to the perceiver (when it may be trusted for a
+        registration), present it against the newest perception, publish. Timing legs: ``perceive`` is the
+        rectification, ``finish`` the rest of the presenter; ``perception`` / ``registration_age`` are those of
+        the perception it used."""
+        perceiver = self._perceiver
+        timing = FrameTiming(read=read_wall_s)
+        try:
+            timing.capture = self._clock.to_wall(frame.stamp_s, read_wall_s)
+            timing.perceive_start = time.time()
+            pre = pipe.preprocess(frame)
+            timing.perceive_end = timing.finish_start = time.time()
+            if pre.rect_left is not None and pre.rect_right is not None and not (pre.status & INPUT_MISSING):
+                perceiver.offer(pipe, frame, (pre.rect_left, pre.rect_right))
+            perception = perceiver.latest(pipe)
+            result = pipe.present(frame, perception=perception, pre=pre)
+        except Exception as exc:  # the pipeline promises not to raise; the loop does not rely on it
+            self._counters.pipeline_errors += 1
+            self._record_error("pipeline", f"{type(exc).__name__}: {exc}")
+            return
+        took = timing.finish_start - timing.perceive_start
+        self._perceive_s = took if self._perceive_s == 0 else self._perceive_s + 0.2 * (took - self._perceive_s)
+        if perception is not None:
+            timing.perception_ms = float(getattr(perception, "wall_ms", float("nan")))
+        self._deliver(result, timing)
+
     def _finish(self, pipe: Any, perceived: Any, timing: FrameTiming) -> None:
         timing.finish_start = time.time()
         try:
@@ -717,6 +768,7 @@ class PerceptionLoop:
             self._record_error("pipeline", f"pipeline returned {type(result).__name__}, not FrameResult")
             return
         timing.processed = result.processed_wall_s
+        timing.registration_age_ms = float(getattr(result, "perception_age_s", float("nan"))) * 1e3
         try:
             self._publish(result, capture_wall_s=timing.capture, read_wall_s=timing.read, timing=timing)
         except Exception as exc:
@@ -829,6 +881,11 @@ class PerceptionLoop:
             "process_ms": round(feed.process_s * 1e3, 1) if feed else None,
             "overlap": None if self._finisher is None else {
                 "perceive_ms": round(self._perceive_s * 1e3, 1), **self._finisher.status()},
+            "present": self.present,
+            "perception": None if self._perceiver is None else {
+                "rectify_ms": round(self._perceive_s * 1e3, 1), **self._perceiver.status(),
+                "registration_age_ms": None if latest is None else finite(
+                    getattr(latest.result, "perception_age_s", None), 1e3, 1)},
             "fetch_ms": round(feed.fetch_s * 1e3, 1) if feed else None,
             "fps": round(self.fps(), 2),
             "frames": c.frames,

@@ -15,6 +15,7 @@ no frame of latency (while it waits, a newer camera frame replaces the one in th
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -39,13 +40,23 @@ class FrameTiming:
     """Stages 5-7 done (``FrameResult.processed_wall_s``)."""
     published: float = 0.0
     """JPEGs encoded, offered to the clients."""
+    perception_ms: float = float("nan")
+    """``[server] present = "every_frame"``: wall time of the perception (stages 2-5) whose registration this
+    frame used, ms; NaN otherwise (or before the first)."""
+    registration_age_ms: float = float("nan")
+    """Age of that registration (this frame's capture minus the perceived frame's), ms; 0 when every stage ran
+    on this frame, NaN before the first registration."""
 
     def json(self) -> dict[str, float]:
         """Durations in ms (``source`` = read - capture, ``queue`` = waits in the slot and between the two
-        halves, ``perceive``, ``finish``, ``encode``, ``server`` = published - capture) and ``published_ms``
-        (epoch ms, for the page's send leg)."""
+        halves, ``perceive``, ``finish``, ``encode``, ``server`` = published - capture), ``published_ms``
+        (epoch ms, for the page's send leg), ``perception`` and ``registration_age`` (ms, null when unknown;
+        presented frames: "perceive" is then the rectification alone, "finish" the rest of the presenter)."""
         def ms(a: float, b: float) -> float:
             return round(max(0.0, (b - a) * 1e3), 2)
+
+        def opt(x: float) -> float | None:
+            return round(float(x), 2) if math.isfinite(x) else None
 
         return {
             "source": ms(self.capture, self.read),
@@ -55,6 +66,8 @@ class FrameTiming:
             "encode": ms(self.processed, self.published),
             "server": ms(self.capture, self.published),
             "published_ms": round(self.published * 1e3, 3),
+            "perception": opt(self.perception_ms),
+            "registration_age": opt(self.registration_age_ms),
         }
 
 

@@ -96,6 +96,8 @@ def _engine_brief(loop: PerceptionLoop) -> dict[str, Any]:
         "state": st["state"], "source": st["source"], "fps": st["fps"], "dropped": st["dropped"],
         "errors": sum(st["errors"].values()), "last_error": st["last_error"],
         "source_state": st.get("source_state"),
+        # [server] present = "every_frame": how often stages 2-5 finish (the registration's refresh rate)
+        "perception_fps": (st.get("perception") or {}).get("fps"),
     }
 
 

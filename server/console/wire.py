@@ -131,6 +131,12 @@ def frame_json(result: FrameResult) -> dict[str, Any]:
             "rmse_mm": finite(reg.inlier_rmse_m, 1e3),
             "registered": reg.T_ecm_preop is not None,
         },
+        # Which frame's stages 2-5 (registration, cloud) the distances used, and how old they are (``safear serve``
+        # presents every frame against the newest perception; over [overlay] stale_after_s: REGISTRATION_STALE).
+        "perception": {
+            "seq": None if result.perception_seq is None else int(result.perception_seq),
+            "age_ms": finite(result.perception_age_s, 1e3, 1),
+        },
         "stage_ms": {k: finite(v, 1.0, 2) for k, v in result.stage_ms.items()},
         "vessel_points": 0 if result.vessel_cloud_ecm is None else int(len(result.vessel_cloud_ecm)),
         "messages": [str(m) for m in result.messages[:5]],
