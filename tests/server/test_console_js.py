@@ -61,6 +61,20 @@ def test_gauge_reading_rules():
     assert out["disconnected"]["mm"] is None and out["none"]["mm"] is None
 
 
+def test_a_stale_registration_is_no_data_with_its_reason():
+    """The server nulls the distances of a frame presented with a registration older than stale_after_s
+    (``REGISTRATION_STALE``); the gauge says why, with the age the telemetry carries."""
+    out = run_module("""
+      const f = {capture_ms: 1000, send_ms: 1010, status: ["REGISTRATION_STALE"], perception: {seq: 3, age_ms: 266.7},
+                 psm1: {distance_mm: null}, psm2: {distance_mm: null}};
+      const none = {...f, perception: {seq: null, age_ms: null}};
+      const opts = {staleMs: 200, connected: true, nowMs: 5010};
+      return [safety.gaugeReading(f, 5000, "psm1", opts), safety.gaugeReading(none, 5000, "psm2", opts)];
+    """)
+    assert out == [{"mm": None, "reason": "registration stale (267 ms)"},
+                   {"mm": None, "reason": "registration stale (none ms)"}]
+
+
 def test_latency_percentiles_and_rate():
     out = run_module("""
       const l = new stats.LatencyStats(1000);
@@ -192,3 +206,24 @@ def test_latency_budget_joins_server_and_page_legs_by_seq():
     assert out["send"] == [2, 9] and out["decode"] == 6 and out["paint"] == 6
     assert out["total"] == [77, 80]
     assert out["totalBudget"] == out["sum"] == 113
+
+
+def test_latency_budget_carries_the_perception_beside_the_path():
+    """The perception's wall time and the registration's age (``timing_ms.perception`` / ``registration_age``)
+    are rows of their own, with their own budgets, not summed into the capture-to-glass total; null adds nothing."""
+    js = (WEB_DIR / "js" / "budget.js").as_uri()
+    out = run_module(f"""
+        const {{ LatencyBudget, SIDE_MS }} = await import("{js}");
+        const b = new LatencyBudget();
+        const t = (pub, perception, age) => ({{ source: 1, queue: 2, perceive: 3, finish: 20, encode: 5, server: 31,
+                                               published_ms: pub, perception, registration_age: age }});
+        b.serverFrame(1, t(10031, 120, 150));
+        b.pageFrame(1, {{ recvLocal: 10033, decodedLocal: 10036, drawLocal: 10040, captureMs: 10000 }});
+        b.serverFrame(2, t(10064, null, null));
+        b.pageFrame(2, {{ recvLocal: 10066, decodedLocal: 10069, drawLocal: 10073, captureMs: 10033 }});
+        const s = b.summary();
+        return {{ p: [s.perception.p50, s.perception.n, s.perception.budget], age: [s.registration_age.p95,
+                 s.registration_age.budget], total: s.total.budget, side: SIDE_MS }};
+    """)
+    assert out["p"] == [120, 1, 100] and out["age"] == [150, 200]
+    assert out["total"] == 113

@@ -9,6 +9,12 @@ import { LatencyStats } from "./stats.js";
 export const BUDGET_MS = { source: 5, queue: 17, perceive: 30, finish: 20, encode: 6, send: 10, decode: 8, paint: 17 };
 export const LEGS = Object.keys(BUDGET_MS);
 const SERVER_LEGS = ["source", "queue", "perceive", "finish", "encode"];
+/**
+ * Beside the path, not summed into the total (`[server] present = "every_frame"`: stages 2-5 run off the frame's
+ * path): `perception`, the wall time of the perception whose registration the frame used, and
+ * `registration_age`, how old that registration was (over [overlay] stale_after_s, 200 ms: NO DATA).
+ */
+export const SIDE_MS = { perception: 100, registration_age: 200 };
 const KEEP = 64; // frames waiting for their other half (telemetry and video arrive on separate sockets)
 
 export class LatencyBudget {
@@ -21,7 +27,7 @@ export class LatencyBudget {
 
   reset() {
     this.stats = {};
-    for (const k of [...LEGS, "total"]) this.stats[k] = new LatencyStats(this.capacity);
+    for (const k of [...LEGS, "total", ...Object.keys(SIDE_MS)]) this.stats[k] = new LatencyStats(this.capacity);
     this.joined = 0;
   }
 
@@ -47,6 +53,7 @@ export class LatencyBudget {
       this.stats.decode.add(p.decodedLocal - p.recvLocal);
       this.stats.paint.add(p.drawLocal - p.decodedLocal);
       this.stats.total.add(p.drawLocal - p.captureMs);
+      for (const k of Object.keys(SIDE_MS)) if (Number.isFinite(s[k])) this.stats[k].add(s[k]);
       this.joined += 1;
       this.server.delete(seq);
       this.page.delete(seq);
@@ -56,13 +63,13 @@ export class LatencyBudget {
     }
   }
 
-  /** {leg: {budget, p50, p95, n}} for every leg and "total" (budget: the sum). */
+  /** {leg: {budget, p50, p95, n}} for every leg, "total" (budget: the sum) and the SIDE_MS rows. */
   summary() {
     const out = {};
     const sum = LEGS.reduce((a, k) => a + BUDGET_MS[k], 0);
     for (const [k, st] of Object.entries(this.stats)) {
       const s = st.summary();
-      out[k] = { budget: k === "total" ? sum : BUDGET_MS[k], p50: s.p50, p95: s.p95, n: s.n };
+      out[k] = { budget: k === "total" ? sum : (BUDGET_MS[k] ?? SIDE_MS[k]), p50: s.p50, p95: s.p95, n: s.n };
     }
     return out;
   }

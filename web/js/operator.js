@@ -290,6 +290,9 @@ function renderPanels() {
     put("s-fit", fmt(f.registration.fitness, 3));
     put("s-rmse", fmt(f.registration.rmse_mm, 2, " mm"));
     put("s-points", String(f.vessel_points));
+    const pa = f.perception ? f.perception.age_ms : null;  // the registration's age (serve presents every frame)
+    put("b-age", pa === null || pa === undefined ? "none yet" :
+      `${Math.round(pa)} ms${f.status.includes("REGISTRATION_STALE") ? " (STALE: NO DATA)" : ""}`);
     const rows = STAGE_ORDER.filter((k) => k in f.stage_ms).map((k) => {
       const ms = f.stage_ms[k] ?? 0;
       const total = f.stage_ms.total || 1;
@@ -303,6 +306,7 @@ function renderPanels() {
     `<tr class="${k === "total" ? "total" : ""}${v.p95 !== null && v.p95 > v.budget ? " over" : ""}"><td>${k}</td>` +
     `<td class="ms">${v.budget}</td><td class="ms">${fmt(v.p50, 1)}</td><td class="ms">${fmt(v.p95, 1)}</td></tr>`)].join(""), true);
   if (eng) {
+    put("b-perception", Number.isFinite(eng.perception_fps) ? `${eng.perception_fps.toFixed(1)} /s` : "every frame");
     put("s-dropped", String(eng.dropped));
     put("s-errors", String(eng.errors));
     put("s-lasterr", eng.last_error || "–");

@@ -25,6 +25,10 @@ export function gaugeReading(frame, recvLocalMs, key, { staleMs, connected, nowM
   const inst = frame[key];
   const tag = inst && inst.uncalibrated ? { uncalibrated: true } : {};
   if (!inst || inst.distance_mm === null || inst.distance_mm === undefined || !Number.isFinite(inst.distance_mm)) {
+    if ((frame.status || []).includes("REGISTRATION_STALE")) {  // the registration in use is too old (or none yet)
+      const a = frame.perception ? frame.perception.age_ms : null;
+      return { mm: null, reason: `registration stale (${Number.isFinite(a) ? Math.round(a) : "none"} ms)`, ...tag };
+    }
     return { mm: null, reason: tag.uncalibrated ? "uncalibrated" : "unknown", ...tag };
   }
   return { mm: inst.distance_mm, reason: null, ...tag };
