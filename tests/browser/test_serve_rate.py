@@ -129,7 +129,9 @@ def _measure_case(browser, console: LiveConsole, label: str, shot: str, *, ends_
         viewers = _viewers(console, window)
         time.sleep(1.0 + WARMUP_S)  # the viewers connect and warm up (they count after their own 1 s)
         page.evaluate(NO_DATA_SAMPLER)
-        frames0, t0 = console.state()["engine"]["frames"], time.time()
+        engine0 = console.state()["engine"]
+        frames0, t0 = engine0["frames"], time.time()
+        perceived0 = (engine0.get("perception") or {}).get("frames", 0)
         import psutil
 
         vproc = psutil.Process(viewers.pid)
@@ -139,14 +141,19 @@ def _measure_case(browser, console: LiveConsole, label: str, shot: str, *, ends_
         nd = page.evaluate("clearInterval(window.__noDataTimer), window.__noData")
         engine = console.state()["engine"]
         frames = engine["frames"] - frames0
-        pipeline_fps = frames / (time.time() - t0)
+        elapsed = time.time() - t0
+        pipeline_fps = frames / elapsed
+        # [server] present = "every_frame": stages 2-5 run beside the presenter; their rate over the window
+        perception = engine.get("perception")
+        perception_fps = None if not perception else (perception["frames"] - perceived0) / elapsed
         stage = page.evaluate("window.safearStats.budget || null")
         out, _ = viewers.communicate(timeout=window + 60)
         remote = json.loads(out)
         page.screenshot(path=str(ARTIFACTS / f"serve_rate_{shot}.png"))  # the latency budget card included
     finally:
         page.close()
-    result = {"label": label, "pipeline_fps": pipeline_fps, "engine": engine, "page": snap, "no_data": nd,
+    result = {"label": label, "pipeline_fps": pipeline_fps, "perception_fps": perception_fps, "engine": engine,
+              "page": snap, "no_data": nd,
               "remote": remote, "budget": stage, "errors": errors, "frames": frames,
               "viewers_cores": viewers_cores}
     _print(result)
@@ -156,7 +163,11 @@ def _measure_case(browser, console: LiveConsole, label: str, shot: str, *, ends_
 def _print(r: dict) -> None:
     page, nd, lat = r["page"], r["no_data"], r["page"]["latency"]
     frac = nd["any"] / max(nd["n"], 1)
-    print(f"\n[{r['label']}] pipeline {r['pipeline_fps']:.1f} fps (engine meter {r['engine']['fps']:.1f}, dropped "
+    perc = r["engine"].get("perception")
+    presented = (f"presented {r['pipeline_fps']:.1f} fps (present = {r['engine'].get('present')}), perception "
+                 f"{r['perception_fps']:.1f} /s ({perc['perception_ms']:.0f} ms each, {perc['errors']} errors)"
+                 if r.get("perception_fps") is not None else f"pipeline {r['pipeline_fps']:.1f} fps")
+    print(f"\n[{r['label']}] {presented} (engine meter {r['engine']['fps']:.1f}, dropped "
           f"{r['engine']['dropped']}); {load_text()}; console, sources and browsers used {page['cpu_cores']:.2f} cores")
     print(f"  operator page: display {page['window_fps']:.1f} fps per eye; capture-to-display p50 {lat['p50']:.0f} ms, "
           f"p95 {lat['p95']:.0f} ms, max {lat['max']:.0f} ms over {lat['n']} images; NO DATA {100 * frac:.1f} % of "
@@ -193,7 +204,8 @@ def _print(r: dict) -> None:
                   legs["processed_to_sent_ms"]["p50"], legs["processed_to_sent_ms"]["p95"],
                   legs["sent_to_received_ms"]["p50"], legs["sent_to_received_ms"]["p95"]))
     if r["budget"]:
-        print("  latency budget (page, p50/p95 ms): " + ", ".join(
+        # the side rows (present = "every_frame"): the perception's wall time and the registration's age
+        print("  latency budget (page, p50/p95 ms; perception and registration_age beside the path): " + ", ".join(
             f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in r["budget"].items() if v and v.get("p50") is not None))
 
 
