@@ -201,6 +201,9 @@ def serve(
         scheme = "https" if tls else "http"
         print(f"SafeAR console   {scheme}://{shown}:{port}/   (surgeon view: {scheme}://{shown}:{port}/surgeon)")
         print(f"  source {source!r}; pages {build.assets_url}; 3D scene on 127.0.0.1:{viser_server.get_port()} via /viser/")
+        print("  every camera frame presented, perception beside it ([server] present = \"every_frame\")"
+              if cfg.server.present == "every_frame" else "  every stage on each published frame ([server] present = "
+              "\"perceived\")")
         if igtl is not None:
             print(f"  OpenIGTLink (3D Slicer) on {igtl.host}:{igtl.port}, coordinates {igtl.coordinates}")
         if haptics is not None:
