@@ -39,7 +39,8 @@ from pipeline.distance.contact import ContactMonitor
 from pipeline.distance.instruments import ToolDistancer
 from pipeline.geometry.calibration import StereoCalibration
 from pipeline.perception.device import describe_device, resolve_device
-from pipeline.perception.disparity import SearchRange, estimate_search_range, vessel_window
+from pipeline.perception.disparity import (SearchRange, check_search_range, estimate_search_range, vessel_window,
+                                           widen_search_range)
 from pipeline.perception.disparity_methods import make_disparity
 from pipeline.perception.preprocess import FrameError, Rectifier
 from pipeline.perception.reconstruction import Reprojector
@@ -194,6 +195,7 @@ class Pipeline:
         and after each re-register request (``estimate_search_range``)."""
         self._range_due = threading.Event()
         self._range_due.set()
+        self._range_trip = None  # the guard's last RangeCheck that asked for a wider range (_guard_search_range)
         self.segmenter = VesselSegmenter(cfg.segmentation, device=self.device)
         self.reprojector = Reprojector(self.rectified, calibration.T_lcam_ecm, cfg.reconstruction)
         self.registrar = Registrar(preop, cfg.registration) if preop is not None else None
@@ -382,6 +384,7 @@ class Pipeline:
                 per.messages.append(seg_error)
             if per.mask is not None and not per.mask.any():
                 per.status |= Status.EMPTY_MASK
+            self._guard_search_range(per)
             if per.disparity is not None and per.mask is not None:
                 recon = guarded("reconstruction", lambda: self.reprojector(per.disparity, per.mask))
                 if recon is not None:
@@ -491,9 +494,29 @@ class Pipeline:
             contact_psm2=contact[1],
         )
 
+    def _guard_search_range(self, per: Perceived) -> None:
+        """The search-range guard (``check_search_range``): drop the vessel's at-limit disparities, flag the frame
+        and have the range estimated again, wider, on the next frame when the range clipped the vessel."""
+        dc = self.cfg.disparity
+        if dc.range == "fixed" or not dc.range_guard or per.disparity is None or per.mask is None:
+            return
+        sr = self.search_range
+        per.disparity, check = check_search_range(per.disparity, per.mask, sr, dc, doffs_px=self.rectified.doffs_px)
+        if check.tripped:
+            per.status |= Status.DISPARITY_RANGE
+            then = "estimating it again on the next frame" if check.retry else "widened as far as the guard goes"
+            per.messages.append(f"disparity range guard: {check.describe(sr)} ({sr.min_disparity}.."
+                                f"{sr.max_disparity} px); at-limit pixels dropped, {then}")
+        if check.retry:
+            self._range_trip = check
+            self._range_due.set()
+
     def _update_search_range(self, per: Perceived) -> None:
         sr = estimate_search_range(per.rect_left, per.rect_right, self.cfg.disparity,
                                    doffs_px=self.rectified.doffs_px)
+        trip, self._range_trip = self._range_trip, None
+        if trip is not None:  # the guard tripped on the previous frame: reach past the limit it hit
+            sr = widen_search_range(sr, self.search_range, trip, self.cfg.disparity, doffs_px=self.rectified.doffs_px)
         if (sr.min_disparity, sr.num_disparities) != (self.search_range.min_disparity,
                                                       self.search_range.num_disparities):
             self.disparity = make_disparity(self.cfg.disparity, search=sr, device=self.device)

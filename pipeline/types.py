@@ -43,6 +43,10 @@ class Status(enum.IntFlag):
     HAND_HAND_UNCALIBRATED = enum.auto()
     """No hand-hand calibration (``T_psm2_psm1``) was given: PSM1 is used as reported, so its distance (the
     right gauge) is uncalibrated (labelled, or NO DATA under "refuse")."""
+    DISPARITY_RANGE = enum.auto()
+    """The disparity search range guard tripped (``[disparity] range_guard``): many vessel disparities sat at the
+    limits of the searched range (the scene moved beyond it) or few had one; those at the limit were dropped
+    from this frame's reconstruction and the range is estimated again, wider, on the next frame."""
 
     def names(self) -> list[str]:
         return [f.name for f in Status if f and f in self and f.name]

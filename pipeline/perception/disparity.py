@@ -24,15 +24,19 @@ speckle-filtered, the left border where the search range does not fit) are NaN. 
 that arrived already rectified with principal points ``doffs`` px apart (``RectifiedStereo.doffs_px``) has
 valid negative disparities down to ``-doffs`` (depth f b / (d + doffs)).
 
-Search range (``range``): "fixed" searches ``min_disparity .. min_disparity + num_disparities - 1``; "auto"
-(the default) measures the scene's disparities from sparse feature matches (``estimate_search_range``: ORB or
+Search range (``range``): "fixed" searches ``min_disparity .. min_disparity + num_disparities - 1``. The
+other two modes measure the scene's disparities from sparse feature matches (``estimate_search_range``: ORB or
 SIFT, Lowe's ratio test, the rectified epipolar row check) at start and on every re-register (the runner calls
-it) and takes robust percentiles plus a margin, rounded outward to multiples of 16 (OpenCV's numDisparities
-must be one; rounding the minimum too keeps the matcher unchanged across small changes of the estimate),
-joined with the fixed range (sparse features miss texture-poor surfaces such as the vessel itself, so "auto"
-extends the configured range, it never narrows it) and clamped to what the geometry allows (d > -doffs).
-On the simulator the estimate lies inside the fixed 0..48 and the range stays exactly that; on the shared
-in-vivo pairs (negative disparities, doffs about 48 px at 640x480) it becomes -32..48.
+it) and take robust percentiles plus a margin. "tight" (the default) searches that measured range alone
+(numDisparities rounded up to a multiple of 16, as OpenCV needs, the minimum any integer): SGBM's time grows
+with the range, and on the simulator 16 px instead of 48 cut the vessel window's matching by a third with a
+bit-identical vessel disparity. Sparse features can miss the texture-poor vessel itself, so the guard
+(``check_search_range``, every frame, in the runner) drops vessel pixels at the range's limits and, when many
+sit there, has the range estimated again on the next frame and widened past the limit hit
+(``widen_search_range``); too few matches fall back to the configured range. "auto" (the behaviour before)
+rounds outward to multiples of 16 and joins the fixed range (it extends the configured range, never narrows
+it), so on the simulator it stays 0..48 and on the shared in-vivo pairs (negative disparities, doffs about 48
+px at 640x480) it becomes -32..48. Both are clamped to what the geometry allows (d > -doffs).
 """
 
 from __future__ import annotations
@@ -51,9 +55,12 @@ class DisparityConfig(BaseModel):
     method: Literal["sgbm", "bm", "sgbm_wls", "sgbm_net"] = "sgbm"
     """Estimator: OpenCV SGBM (3-way), block matching, SGBM followed by the WLS filter, or SGBM refined by the
     learned network of ``pipeline/perception/learned_disparity.py`` (committed weights; needs torch)."""
-    range: Literal["auto", "fixed"] = "auto"
+    range: Literal["tight", "auto", "fixed"] = "tight"
     """Search range: "fixed" = ``min_disparity`` .. + ``num_disparities``; "auto" = that range extended to the
-    disparities sparse feature matches measure at start and on re-register (``estimate_search_range``)."""
+    disparities sparse feature matches measure at start and on re-register (``estimate_search_range``);
+    "tight" = the measured disparities alone (percentiles + margin, ``num_disparities`` rounded up to 16,
+    any integer minimum), with the configured range as the fallback when the features cannot be measured and
+    ``range_guard`` watching the vessel's disparities for the range's limits."""
     min_disparity: int = 0
     """Lowest disparity searched, px at working resolution; signed (negative for already-rectified input whose
     principal points differ: ``RectifiedStereo.doffs_px``)."""
@@ -119,12 +126,30 @@ class DisparityConfig(BaseModel):
     """"auto": a match is kept only if its rows differ by at most this (rectified images: same row), px."""
     range_max_disparities: int = 256
     """"auto": the widest search range it may choose, px (multiple of 16): SGBM's time grows with it."""
+    range_guard: bool = True
+    """"tight" / "auto": check every frame's vessel disparities against the search range
+    (``check_search_range``): mask pixels within ``GUARD_LIMIT_PX`` of the lowest or highest disparity searched
+    are dropped (their true value may lie beyond the range), and when more than ``range_guard_fraction`` of them
+    sit there, or fewer than ``range_guard_min_valid`` of the mask has a disparity, the frame is flagged
+    (``Status.DISPARITY_RANGE``) and the range is estimated again on the next frame, widened past the limit
+    that was hit (``widen_search_range``). Off: no check (the range can clip the vessel's depth unseen)."""
+    range_guard_fraction: float = 0.05
+    """Trip the guard when more than this fraction of the mask's disparities lie at one limit of the range."""
+    range_guard_min_valid: float = 0.5
+    """Trip the guard when fewer than this fraction of the mask's pixels have a disparity (0 = never)."""
 
     @field_validator("num_disparities", "range_max_disparities")
     @classmethod
     def _multiple_of_16(cls, v: int) -> int:
         if v <= 0 or v % 16:
             raise ValueError("must be a positive multiple of 16")
+        return v
+
+    @field_validator("range_guard_fraction", "range_guard_min_valid")
+    @classmethod
+    def _fraction(cls, v: float) -> float:
+        if not 0.0 <= v <= 1.0:
+            raise ValueError("must be in 0..1")
         return v
 
     @field_validator("range_percentile")
@@ -524,11 +549,14 @@ class SearchRange:
     num_disparities: int
     """Number of disparities searched, px (multiple of 16)."""
     source: str = "fixed"
-    """"fixed" (the configuration), "auto" (estimated) or "fixed (...)" saying why the estimate was not used."""
+    """"fixed" (the configuration), "tight" or "auto" (estimated in that mode), "fixed (...)" saying why the
+    estimate was not used; ", widened: ..." appended after the guard tripped (``widen_search_range``)."""
     matches: int = 0
     """Feature matches the estimate used (0 for a fixed range)."""
     measured: tuple[float, float] | None = None
     """(low, high) percentile disparities of the matches, px; None when not measured."""
+    widened: int = 0
+    """How many times the guard widened the range since the last plain estimate (``widen_search_range``)."""
 
     @property
     def max_disparity(self) -> int:
@@ -600,8 +628,9 @@ def estimate_search_range(
             must exceed ``-doffs_px`` (points beyond infinity do not exist), so the range starts no lower.
             None: unknown geometry (a bare image pair), no clamp.
     Returns:
-        The range: ``min_disparity`` a multiple of 16 (or the geometric limit), ``num_disparities`` a multiple
-        of 16 at most ``range_max_disparities``; ``source`` says "auto" or why the fixed range was kept.
+        The range: ``num_disparities`` a multiple of 16 at most ``range_max_disparities``; ``min_disparity`` a
+        multiple of 16 for "auto", any integer for "tight" (or the geometric limit); ``source`` says the mode
+        ("tight" / "auto") or why the fixed range was kept (too few matches, too wide a span).
     """
     if cfg.range == "fixed":
         return SearchRange.fixed(cfg)
@@ -613,12 +642,176 @@ def estimate_search_range(
     if d.size < cfg.range_min_matches:
         return SearchRange.fixed(cfg, f"{d.size} feature matches, fewer than {cfg.range_min_matches}")
     lo, hi = (float(x) for x in np.percentile(d, [cfg.range_percentile, 100.0 - cfg.range_percentile]))
-    low = min(16 * math.floor((lo - cfg.range_margin_px) / 16.0), cfg.min_disparity)
-    high = max(hi + cfg.range_margin_px, cfg.min_disparity + cfg.num_disparities - 1)
-    if doffs_px is not None:
-        low = max(low, math.floor(-doffs_px))  # -doffs: a point at infinity
-    num = 16 * math.ceil((high - low + 1) / 16.0)
+    floor = math.floor(-doffs_px) if doffs_px is not None else None  # -doffs: a point at infinity
+    if cfg.range == "tight":
+        # The measured range alone: numDisparities must be a multiple of 16, minDisparity need not be, so the
+        # rounding's slack is split between both ends (the guard then sees a change either way as early).
+        low, high = math.floor(lo - cfg.range_margin_px), math.ceil(hi + cfg.range_margin_px)
+        num = 16 * math.ceil((high - low + 1) / 16.0)
+        low -= (num - (high - low + 1)) // 2
+        if floor is not None:
+            low = max(low, floor)
+    else:
+        low = min(16 * math.floor((lo - cfg.range_margin_px) / 16.0), cfg.min_disparity)
+        high = max(hi + cfg.range_margin_px, cfg.min_disparity + cfg.num_disparities - 1)
+        if floor is not None:
+            low = max(low, floor)
+        num = 16 * math.ceil((high - low + 1) / 16.0)
     if num > cfg.range_max_disparities:
         return SearchRange.fixed(cfg, f"matches span {lo:.1f}..{hi:.1f} px, wider than range_max_disparities "
                                       f"{cfg.range_max_disparities}")
-    return SearchRange(int(low), int(num), "auto", int(d.size), (lo, hi))
+    return SearchRange(int(low), int(num), cfg.range, int(d.size), (lo, hi))
+
+
+GUARD_LIMIT_PX = 1.0
+"""A disparity within this of the lowest or highest disparity searched sits at the range's limit: SGBM puts a
+pixel whose true disparity lies beyond the range on the limit (measured on the simulator with ranges that miss
+the vessel: 42-98 % of its pixels there; with a range that holds it, none)."""
+GUARD_MIN_PIXELS = 50
+"""Masks smaller than this (px) are too little evidence for the guard to trip (at-limit pixels still drop)."""
+GUARD_STEP_PX = 16
+"""How far past the limit it hit the guard widens the range, px (a multiple of 16: one matcher step)."""
+GUARD_MAX_WIDENINGS = 2
+"""Widenings in a row at most (until the next plain estimate, e.g. on re-register): a limit that keeps filling
+after two steps is not the range (wrong matches that follow the limit, such as a border matched against
+padding); its pixels are still dropped and the frame still flagged, but the range is not estimated again, so
+neither the matcher's cost nor the estimates' can run away."""
+
+
+@dataclass(frozen=True)
+class RangeCheck:
+    """One frame's vessel disparities against the search range in use (``check_search_range``)."""
+
+    pixels: int
+    """Mask pixels checked."""
+    valid: float
+    """Fraction of them with a disparity from the matcher (at-limit ones included)."""
+    at_low: float
+    """Fraction of the mask's disparities within ``GUARD_LIMIT_PX`` of the lowest disparity searched (0 when
+    that is the geometric limit -doffs: nothing lies beyond infinity)."""
+    at_high: float
+    """The same at the highest disparity searched."""
+    low: bool = False
+    """The lower limit was hit (``at_low + at_high`` above ``range_guard_fraction``, ``at_low`` at least half
+    of it)."""
+    high: bool = False
+    """The upper limit was hit."""
+    collapsed: bool = False
+    """Fewer than ``range_guard_min_valid`` of the mask has a disparity while the range is narrower than the
+    configured one (inside it, holes are glare or occlusion, not the range)."""
+
+    retry: bool = False
+    """Tripped and the range may still be widened (``SearchRange.widened < GUARD_MAX_WIDENINGS``): estimate
+    the range again (``widen_search_range``) on the next frame."""
+
+    @property
+    def tripped(self) -> bool:
+        return self.low or self.high or self.collapsed
+
+    def describe(self, search: "SearchRange") -> str:
+        parts = []
+        if self.low:
+            parts.append(f"{self.at_low:.0%} of the vessel at the lower limit {search.min_disparity} px")
+        if self.high:
+            parts.append(f"{self.at_high:.0%} of the vessel at the upper limit {search.max_disparity} px")
+        if self.collapsed:
+            parts.append(f"only {self.valid:.0%} of the vessel has a disparity")
+        return "; ".join(parts) if parts else "vessel disparities inside the range"
+
+
+def check_search_range(
+    disparity: np.ndarray,
+    mask: np.ndarray,
+    search: SearchRange,
+    cfg: DisparityConfig,
+    *,
+    doffs_px: float | None = None,
+) -> tuple[np.ndarray, RangeCheck]:
+    """The search-range guard (``[disparity] range_guard``): are the vessel's disparities inside the range?
+
+    A true disparity beyond the searched range is not reported as invalid: SGBM puts it on the nearest limit
+    (or, less often, on a wrong match inside). So mask pixels within ``GUARD_LIMIT_PX`` of either limit are
+    dropped (NaN; their depth may be clipped), and the check trips when more than ``range_guard_fraction`` of
+    the mask's disparities sat at the limits (both together; each limit holding at least half of that is
+    marked hit), or when fewer than ``range_guard_min_valid`` of the mask has a disparity while the range is
+    narrower than the configured ``min_disparity`` .. + ``num_disparities``.
+    Costs one pass over the mask's pixels (well under a millisecond at 640x360).
+
+    Args:
+        disparity: (h, w) float32 px, NaN invalid (rect_lcam), as the estimator returned it with ``search``.
+        mask: (h, w) bool, the vessel mask (the pixels that are reprojected).
+        search: the search range the disparity was matched with.
+        cfg: the disparity configuration (``range_guard_fraction``, ``range_guard_min_valid``, fixed range).
+        doffs_px: cx_right - cx_left of the rectified cameras, px; a lower limit at -doffs (infinity) or below
+            is not a saturation. None: unknown geometry, both limits are checked.
+    Returns:
+        (disparity, check): the disparity with the at-limit mask pixels set to NaN (a copy when any were; the
+        input itself otherwise) and the ``RangeCheck``.
+    """
+    values = disparity[mask]
+    n = int(values.size)
+    with np.errstate(invalid="ignore"):
+        at_low = values <= search.min_disparity + GUARD_LIMIT_PX
+        at_high = values >= search.max_disparity - GUARD_LIMIT_PX
+    if doffs_px is not None and search.min_disparity <= math.floor(-doffs_px) + GUARD_LIMIT_PX:
+        at_low[:] = False
+    n_ok = int(np.count_nonzero(np.isfinite(values)))
+    n_low, n_high = int(np.count_nonzero(at_low)), int(np.count_nonzero(at_high))
+    out = disparity
+    if n_low or n_high:
+        out = disparity.copy()
+        out[mask] = np.where(at_low | at_high, np.float32(np.nan), values)
+    f_low = n_low / n_ok if n_ok else 0.0
+    f_high = n_high / n_ok if n_ok else 0.0
+    valid = n_ok / n if n else 0.0
+    enough = n >= GUARD_MIN_PIXELS
+    fallback = SearchRange.fixed(cfg)
+    narrower = (search.min_disparity > fallback.min_disparity or search.max_disparity < fallback.max_disparity)
+    # Both limits together: a scene far outside the range on fine texture gives wrong matches spread over the
+    # whole range (measured on a noise plane 12 px above a 16 px range: 4 % at each limit, 60 % valid), a
+    # smooth scene piles up on the nearer limit (the simulator: 42-98 %). A limit holding at least half the
+    # trip fraction is widened.
+    over = enough and f_low + f_high > cfg.range_guard_fraction
+    low = over and f_low >= cfg.range_guard_fraction / 2
+    high = over and f_high >= cfg.range_guard_fraction / 2
+    collapsed = enough and narrower and valid < cfg.range_guard_min_valid
+    check = RangeCheck(pixels=n, valid=valid, at_low=f_low, at_high=f_high, low=low, high=high,
+                       collapsed=collapsed,
+                       retry=(low or high or collapsed) and search.widened < GUARD_MAX_WIDENINGS)
+    return out, check
+
+
+def widen_search_range(
+    estimate: SearchRange,
+    previous: SearchRange,
+    check: RangeCheck,
+    cfg: DisparityConfig,
+    *,
+    doffs_px: float | None = None,
+) -> SearchRange:
+    """The range to use after the guard tripped with ``previous``: the new ``estimate`` (of the frame after),
+    reaching at least ``GUARD_STEP_PX`` past each limit that was hit (sparse features may miss the vessel,
+    so the estimate alone could repeat the range that clipped it), and joined with the configured range when
+    the mask's disparities collapsed. Clamped to d >= -doffs and to ``range_max_disparities`` (keeping the
+    end that was hit)."""
+    low, high = estimate.min_disparity, estimate.max_disparity
+    if check.low:
+        low = min(low, previous.min_disparity - GUARD_STEP_PX)
+    if check.high:
+        high = max(high, previous.max_disparity + GUARD_STEP_PX)
+    if check.collapsed:
+        fallback = SearchRange.fixed(cfg)
+        low = min(low, fallback.min_disparity, previous.min_disparity)
+        high = max(high, fallback.max_disparity, previous.max_disparity)
+    floor = math.floor(-doffs_px) if doffs_px is not None else None
+    if floor is not None:
+        low = max(low, floor)
+    num = 16 * math.ceil((high - low + 1) / 16.0)
+    if num > cfg.range_max_disparities:
+        num = cfg.range_max_disparities
+        if check.high and not check.low:  # keep the end that was hit
+            low = high - num + 1
+            if floor is not None:
+                low = max(low, floor)
+    source = f"{estimate.source}, widened: {check.describe(previous)}"
+    return SearchRange(int(low), int(num), source, estimate.matches, estimate.measured, previous.widened + 1)

@@ -99,11 +99,28 @@ class TestRectifiedCalibration:
 
 @pytest.fixture(scope="module")
 def estimate(moto):
-    """The default configuration's auto range and SGBM estimate on the shifted pair."""
-    cfg = DisparityConfig()
+    """The auto range (``range = "auto"``, before "tight" became the default) and SGBM on the shifted pair."""
+    cfg = DisparityConfig(range="auto")
     doffs = moto["calib"].rectify().doffs_px
     sr = estimate_search_range(moto["left"], moto["right"], cfg, doffs_px=doffs)
     return sr, make_disparity(cfg, search=sr)(moto["left"], moto["right"])
+
+
+def test_tight_range_covers_the_signed_truth(moto):
+    """The default "tight" range on the shifted pair: inside what "auto" searches, still covering the signed
+    truth's 2..98 %, never beyond infinity, and as many pixels within 2 px of the truth there."""
+    doffs = moto["calib"].rectify().doffs_px
+    tight = estimate_search_range(moto["left"], moto["right"], DisparityConfig(), doffs_px=doffs)
+    auto = estimate_search_range(moto["left"], moto["right"], DisparityConfig(range="auto"), doffs_px=doffs)
+    gt, valid = moto["gt"], moto["valid"]
+    lo, hi = np.percentile(gt[valid], [2, 98])
+    assert tight.source == "tight" and tight.num_disparities % 16 == 0
+    assert tight.min_disparity <= lo and tight.max_disparity >= hi and tight.min_disparity >= -(DOFFS + SHIFT)
+    assert tight.num_disparities < auto.num_disparities
+    inside = valid & (gt > tight.min_disparity + 1) & (gt < tight.max_disparity - 1)
+    good = [(np.isfinite(d) & (np.abs(d - gt) < 2))[inside].mean() for d in
+            (make_disparity(DisparityConfig(), search=sr)(moto["left"], moto["right"]) for sr in (tight, auto))]
+    assert good[0] >= good[1] - 0.01, good
 
 
 class TestSignedDisparity:
@@ -189,7 +206,7 @@ def test_runner_estimates_the_range_at_start_and_on_reregister(moto):
     from pipeline.runner import Pipeline
     from pipeline.types import StereoFrame
 
-    cfg = load_config(None, {"segmentation": {"method": "colour"}, "disparity": {"region": "frame"}})
+    cfg = load_config(None, {"segmentation": {"method": "colour"}, "disparity": {"region": "frame", "range": "auto"}})
     frame = StereoFrame(seq=0, stamp_s=0.0, left=moto["left"], right=moto["right"], psm1=None, psm2=None)
     with Pipeline(cfg, moto["calib"], None, render=False) as pipe:
         r0 = pipe(frame)
