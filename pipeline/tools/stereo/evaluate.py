@@ -314,43 +314,61 @@ def evaluate_without_truth(
         samples: the pairs.
         methods: method names ``factory`` knows.
         factory: builds an estimator per (method, search range); built once per distinct range.
-        cfg: the ``[disparity]`` settings: its ``range`` ("auto": ``estimate_search_range`` per pair, as the
-            runner does at start) and fixed range.
+        cfg: the ``[disparity]`` settings: its ``range`` ("tight" / "auto": ``estimate_search_range`` per
+            pair, as the runner does at start; with a mask and ``range_guard``, then the runner's guard on a
+            steady scene: estimated again, wider, while ``check_search_range`` asks, and the at-limit mask
+            pixels dropped from every method's map) and fixed range.
         search: force this search range for every pair (None: from ``cfg``).
         repeat: time each call this many times (median).
     Returns:
-        One row per pair: ``{"pair", "search": {min_disparity, num_disparities, source, matches, measured},
+        One row per pair: ``{"pair", "search": {min_disparity, num_disparities, source, matches, widened,
+        measured},
         "range_ms", "methods": {method: figures + ms_per_frame}}``.
     """
     from tqdm import tqdm
 
-    from pipeline.perception.disparity import estimate_search_range
+    from pipeline.perception.disparity import check_search_range, estimate_search_range, widen_search_range
 
     if not methods:
         raise ValueError("no stereo method to evaluate")
     built: dict[tuple, DisparityEstimator] = {}
     rows: list[dict] = []
+
+    def estimator(m: str, sr: SearchRange, s: PairSample) -> DisparityEstimator:
+        key = (m, sr.min_disparity, sr.num_disparities)
+        if key not in built:
+            built[key] = factory(m, sr)
+            built[key](s.left, s.right)  # warm-up
+        return built[key]
+
     bar = tqdm(total=total, disable=not progress, desc="stereo eval", unit="pair")
     try:
         for s in samples:
             t0 = time.perf_counter()
             sr = search if search is not None else estimate_search_range(s.left, s.right, cfg, doffs_px=s.doffs_px)
             range_ms = (time.perf_counter() - t0) * 1e3
+            guard = search is None and cfg.range != "fixed" and cfg.range_guard and s.mask is not None
+            while guard:  # the runner's guard on a steady scene (bounded: each retry widens, at most a few)
+                _, check = check_search_range(estimator(methods[0], sr, s)(s.left, s.right), s.mask, sr, cfg,
+                                              doffs_px=s.doffs_px)
+                if not check.retry:
+                    break
+                sr = widen_search_range(estimate_search_range(s.left, s.right, cfg, doffs_px=s.doffs_px), sr, check,
+                                        cfg, doffs_px=s.doffs_px)
             row = {"pair": s.name, "range_ms": range_ms, "methods": {},
                    "search": {"min_disparity": sr.min_disparity, "num_disparities": sr.num_disparities,
-                              "source": sr.source, "matches": sr.matches,
+                              "source": sr.source, "matches": sr.matches, "widened": sr.widened,
                               "measured": None if sr.measured is None else list(sr.measured)}}
             for m in methods:
                 bar.set_postfix_str(f"{s.name} {m}", refresh=False)
-                key = (m, sr.min_disparity, sr.num_disparities)
-                if key not in built:
-                    built[key] = factory(m, sr)
-                    built[key](s.left, s.right)  # warm-up
+                est = estimator(m, sr, s)
                 times = []
                 for _ in range(max(1, int(repeat))):
                     t0 = time.perf_counter()
-                    d = built[key](s.left, s.right)
+                    d = est(s.left, s.right)
                     times.append((time.perf_counter() - t0) * 1e3)
+                if guard:  # what the runner reprojects: the at-limit mask pixels dropped
+                    d, _ = check_search_range(d, s.mask, sr, cfg, doffs_px=s.doffs_px)
                 fig = no_truth_figures(s.left, s.right, d, s.mask)
                 fig["ms_per_frame"] = float(np.median(times))
                 row["methods"][m] = fig
