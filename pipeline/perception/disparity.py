@@ -133,8 +133,10 @@ class DisparityConfig(BaseModel):
     sit there, or fewer than ``range_guard_min_valid`` of the mask has a disparity, the frame is flagged
     (``Status.DISPARITY_RANGE``) and the range is estimated again on the next frame, widened past the limit
     that was hit (``widen_search_range``). Off: no check (the range can clip the vessel's depth unseen)."""
-    range_guard_fraction: float = 0.05
-    """Trip the guard when more than this fraction of the mask's disparities lie at one limit of the range."""
+    range_guard_fraction: float = 0.02
+    """Trip the guard when more than this fraction of the mask's disparities lie at the range's limits (on the 20
+    in-vivo pairs 0.02 kept the artery's mask density of "auto", 0.938 -> 0.939; 0.05 left 4 pairs clipped by 2-3
+    %, 0.933; 0.01 widened one pair twice for wrong matches at a limit)."""
     range_guard_min_valid: float = 0.5
     """Trip the guard when fewer than this fraction of the mask's pixels have a disparity (0 = never)."""
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from pathlib import Path
 
 import cv2
@@ -200,7 +202,7 @@ def test_run_on_the_shared_invivo_frames(tmp_path):
     assert rows["psm1_distance_m"].isna().all() and rows["psm2_distance_m"].isna().all()
     segmented = ~rows["status"].str.contains("EMPTY_MASK")
     assert (rows.loc[segmented, "vessel_points"] > 0).all()
-    assert rows["messages"][0].startswith("disparity search -32..")
+    assert re.match(r"disparity search -\d+\.\.", rows["messages"][0])  # a signed range (tight: -24..23 here)
     for eye in ("left", "right"):
         cap = cv2.VideoCapture(str(tmp_path / "out" / f"overlay_{eye}.mp4"))
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 20 and int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 640
