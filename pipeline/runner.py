@@ -191,8 +191,9 @@ class Pipeline:
         ``DeviceError`` when "cuda" was asked for and is not usable)."""
         self.disparity = make_disparity(cfg.disparity, device=self.device)
         self.search_range = SearchRange.fixed(cfg.disparity)
-        """The disparity search range in use; ``[disparity] range = "auto"`` re-estimates it on the first frame
-        and after each re-register request (``estimate_search_range``)."""
+        """The disparity search range in use; ``[disparity] range = "tight"`` / ``"auto"`` re-estimates it on the
+        first frame, after each re-register request (``estimate_search_range``) and, wider, on the frame after
+        the range guard tripped (``_guard_search_range``)."""
         self._range_due = threading.Event()
         self._range_due.set()
         self._range_trip = None  # the guard's last RangeCheck that asked for a wider range (_guard_search_range)
@@ -384,8 +385,8 @@ class Pipeline:
                 per.messages.append(seg_error)
             if per.mask is not None and not per.mask.any():
                 per.status |= Status.EMPTY_MASK
-            self._guard_search_range(per)
             if per.disparity is not None and per.mask is not None:
+                guarded("disparity", lambda: self._guard_search_range(per))
                 recon = guarded("reconstruction", lambda: self.reprojector(per.disparity, per.mask))
                 if recon is not None:
                     per.depth = recon.depth_m
