@@ -121,6 +121,11 @@ class TestGuard:
         _, check = check_search_range(d, MASK, sr, cfg, doffs_px=0.0)
         wide = widen_search_range(sr, sr, check, cfg, doffs_px=0.0)  # the estimate repeats 13..28
         assert wide.min_disparity == 13 and wide.max_disparity >= 28 + GUARD_STEP_PX
+        # No features on the next frame: the configured range is the fallback, still reaching past the limit.
+        blind = widen_search_range(SearchRange.fixed(cfg, "3 feature matches, fewer than 30"), sr, check, cfg,
+                                   doffs_px=0.0)
+        assert blind.min_disparity <= cfg.min_disparity and blind.max_disparity >= 47
+        assert blind.source.startswith("fixed (3 feature matches") and "widened" in blind.source
 
     def test_widening_stops_after_the_cap(self):
         """A limit that keeps filling (wrong matches that follow it) may widen the range only
