@@ -48,6 +48,10 @@ class Status(enum.IntFlag):
     ``[overlay] stale_after_s`` earlier (or none exists yet): ``safear serve``'s presenter runs every camera frame
     against the newest perception result (``Pipeline.present``), which may lag; its distances are NO DATA.
     (Appended last: the stored ``status_code`` of the other flags keeps its bits.)"""
+    DISPARITY_RANGE = enum.auto()
+    """The disparity search range guard tripped (``[disparity] range_guard``): many vessel disparities sat at the
+    limits of the searched range (the scene moved beyond it) or few had one; those at the limit were dropped
+    from this frame's reconstruction and the range is estimated again, wider, on the next frame."""
 
     def names(self) -> list[str]:
         return [f.name for f in Status if f and f in self and f.name]
