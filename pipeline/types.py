@@ -261,6 +261,10 @@ class FrameResult:
     stamp_ns: int | None = None
     """Capture time of the input, int ns: the source's ``StereoFrame.stamp_ns`` unchanged (``stamp_s`` rounded
     to ns when not given)."""
+    fixture: tuple | None = None
+    """(PSM1's master, PSM2's master) ``pipeline.distance.fixture.CommandedForce``: the wrench the console
+    commanded for this frame (server/haptics.py, set before the frame is published); None where no force
+    output was consulted (headless runs, offline tools)."""
 
     def __post_init__(self) -> None:
         self.stamp_ns = stamp_ns_of(self.stamp_s) if self.stamp_ns is None else int(self.stamp_ns)

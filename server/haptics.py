@@ -25,6 +25,10 @@ What it cannot do: a process killed outright (SIGKILL, power loss) sends nothing
 last wrench until the teleoperation stops following (clutch, operator leaves, or the teleop is disabled),
 which resets it. ``max_force_n`` bounds that case.
 
+The record: each frame's commanded wrench per master (``CommandedForce``: vector in the master's frame, N, and
+the state: active, or why zero) is set on ``FrameResult.fixture`` by the loop's result hook before the frame is
+published, so the console's telemetry (``wire.haptics_json``) and the study samples carry what the surgeon felt.
+
 The transport reuses roslibpy (as ``pipeline/sources/rosbridge.py`` does) for connection and reconnection
 with backoff, and writes the rosbridge v2 ``advertise`` / ``publish`` / ``unadvertise`` operations itself.
 """
@@ -41,7 +45,14 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from pipeline.distance.fixture import FixtureForce, HapticsConfig, VirtualFixture, rotation_psm1_from_ecm
+from pipeline.distance.fixture import (
+    CommandedForce,
+    FixtureForce,
+    HapticsConfig,
+    VirtualFixture,
+    commanded_force,
+    rotation_psm1_from_ecm,
+)
 from pipeline.types import FrameResult
 from server.study.modalities import HAPTIC
 
@@ -115,7 +126,8 @@ class HapticsPublisher:
     """
 
     def __init__(self, cfg: HapticsConfig, url: str, *, gate: Callable[[], str | None] | None = None,
-                 connect: bool = True, reconnect_min_s: float = 0.5, reconnect_max_s: float = 8.0) -> None:
+                 connect: bool = True, reconnect_min_s: float = 0.5, reconnect_max_s: float = 8.0,
+                 on_watchdog: Callable[[float], None] | None = None) -> None:
         parsed = urlparse(url)
         if parsed.scheme not in ("ws", "wss") or not parsed.hostname:
             raise HapticsError(f"haptics: {url!r} is not a websocket URL (ws://HOST:9090)")
@@ -123,6 +135,9 @@ class HapticsPublisher:
         self.cfg = cfg
         self.fixture = VirtualFixture(cfg)
         self.gate = gate or (lambda: None)
+        self.on_watchdog = on_watchdog
+        """Called with the stall (s since the last frame) when the watchdog zeroes the force (the console logs
+        a ``haptics_watchdog`` event into the study session: a stall has no frames, hence no samples)."""
         self.reconnect_min_s = float(reconnect_min_s)
         self.reconnect_max_s = float(reconnect_max_s)
         self.topics = {psm: cfg.wrench_topic(psm) for psm in (1, 2)}
@@ -219,6 +234,20 @@ class HapticsPublisher:
             self.stats["frames"] += 1
             self._cv.notify_all()
 
+    def command(self, result: FrameResult) -> tuple[CommandedForce, CommandedForce]:
+        """``observe(result)`` and return what is commanded for it (PSM1's master, PSM2's master): the law's
+        forces through the gates, as the publishing thread sends them right after, recorded per frame in the
+        telemetry and the study samples (``CommandedForce``: "stale", "disabled", "disconnected", ...)."""
+        self.observe(result)
+        pair = self.current()
+        connected = self.connected
+        return (commanded_force(pair[0], self.cfg.master(1), status=int(result.status), connected=connected),
+                commanded_force(pair[1], self.cfg.master(2), status=int(result.status), connected=connected))
+
+    def annotate(self, result: FrameResult) -> None:
+        """The console's result hook: ``result.fixture = self.command(result)`` before the frame is published."""
+        result.fixture = self.command(result)
+
     # ------------------------------------------------------------------ publishing thread
     def current(self, now: float | None = None) -> tuple[FixtureForce, FixtureForce]:
         """What would be sent now: the latest forces, or zeros (watchdog, gate, nothing yet)."""
@@ -253,7 +282,13 @@ class HapticsPublisher:
             tripped = pair[0].reason == "watchdog"
             if tripped and not self._tripped:
                 self.stats["watchdog_trips"] += 1
-                log.warning("haptics: no frame for %.0f ms: zero force", (now - (observed or now)) * 1e3)
+                stall = now - (observed or now)
+                log.warning("haptics: no frame for %.0f ms: zero force", stall * 1e3)
+                if self.on_watchdog is not None:
+                    try:
+                        self.on_watchdog(stall)
+                    except Exception as exc:  # noqa: BLE001 - logging must not stop the zero force
+                        log.debug("haptics: watchdog callback: %s", exc)
             self._tripped = tripped
             if self._send_pair(pair) and fresh and observed is not None:
                 self.latency_s.append(time.monotonic() - observed)
@@ -345,13 +380,36 @@ def haptics_url(cfg: Any, source: str | None) -> str:
 
 def attach_haptics(loop: Any, cfg: Any, *, source: str | None) -> HapticsPublisher | None:
     """``safear serve``: when ``[haptics] enabled = true``, a connected ``HapticsPublisher`` fed by the loop
-    (``add_context_listener`` / ``add_observer``, like server/igtl.py), gated by the study modality and
-    (``live_only``) by the source being a live rosbridge. The
-    caller closes it when the loop stops. None when disabled; ``HapticsError`` without a usable URL."""
+    (``add_context_listener``, and ``add_result_hook``: each frame's commanded forces go into
+    ``FrameResult.fixture`` before it is published, so the telemetry and the study sample carry them), gated by
+    the study modality and (``live_only``) by the source being a live rosbridge; a watchdog trip is logged into
+    the study session (``haptics_watchdog``). The caller closes it when the loop stops. None when disabled (the
+    frames then record zero force, "disabled"); ``HapticsError`` without a usable URL."""
+    hook = getattr(loop, "add_result_hook", None)
     if not cfg.haptics.enabled:
+        if hook is not None:  # the record says so: no force output, no force felt (docs/haptics.md)
+            hook(no_force_output(cfg.haptics), name="haptics")
         return None
     gates = [modality_gate(loop.sessions)] + ([source_gate(loop)] if cfg.haptics.live_only else [])
-    pub = HapticsPublisher(cfg.haptics, haptics_url(cfg, source), gate=all_gates(*gates))
+    sessions = loop.sessions
+
+    def watchdog_event(stall_s: float) -> None:
+        sessions.log_event("haptics_watchdog", {"stall_ms": round(stall_s * 1e3, 1)})
+
+    pub = HapticsPublisher(cfg.haptics, haptics_url(cfg, source), gate=all_gates(*gates), on_watchdog=watchdog_event)
     loop.add_context_listener(pub.set_context)
-    loop.add_observer(pub.observe, name="haptics")
+    # Synchronously, before the frame is published: the telemetry and the study sample of a frame carry the
+    # force commanded for it (and the wrench goes out without an observer thread's hop).
+    loop.add_result_hook(pub.annotate, name="haptics")
     return pub
+
+
+def no_force_output(cfg: HapticsConfig) -> Callable[[FrameResult], None]:
+    """The result hook of a console without force output: every frame records zero force, "disabled"."""
+    zero = FixtureForce(reason="disabled")
+    masters = (cfg.master(1), cfg.master(2))
+
+    def annotate(result: FrameResult) -> None:
+        result.fixture = (commanded_force(zero, masters[0]), commanded_force(zero, masters[1]))
+
+    return annotate

@@ -44,7 +44,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from pipeline.types import FrameResult, InstrumentDistance, uncalibrated_arms
+from pipeline.types import INPUT_MISSING, FrameResult, InstrumentDistance, uncalibrated_arms
 
 Master = Literal["MTMR", "MTML"]
 IDENTITY3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -166,6 +166,55 @@ class FixtureForce:
     def zeroed(self, reason: Reason) -> "FixtureForce":
         """The same record with no force (what the publisher sends when it overrides the law)."""
         return FixtureForce(reason=reason, distance_m=self.distance_m, closing_mps=self.closing_mps)
+
+
+ForceState = Literal["active", "outside", "stale", "no_data", "uncalibrated", "no_direction", "disabled", "watchdog",
+                     "disconnected"]
+FORCE_STATES: tuple[str, ...] = ("active", "outside", "stale", "no_data", "uncalibrated", "no_direction", "disabled",
+                                 "watchdog", "disconnected")
+"""What a master was commanded for a frame, as the telemetry and the study samples record it: "active" (the
+fixture pushed), or why the force was zero: "outside" (beyond the threshold), "stale" (the frame's inputs were
+missing, corrupt or stale: the law's "no_data" on such a frame), "no_data" (the distance was unknown: no
+kinematics, no registration, a stage error), "uncalibrated", "no_direction", "disabled" (the force output is
+off: ``[haptics]`` disabled, a Control/AR session, a replay under ``live_only``), "watchdog" (no frame for
+``watchdog_s``), "disconnected" (rosbridge down: nothing could be sent, so what the MTM held is unknown)."""
+
+
+@dataclass(frozen=True)
+class CommandedForce:
+    """One master's commanded wrench for one frame (server/haptics.py ``HapticsPublisher.command``): the record
+    the console's telemetry and the study's samples keep of what the surgeon's hand was pushed with."""
+
+    master: str
+    """The MTM (``[haptics] psm1_master`` / ``psm2_master``)."""
+    force_mtm: np.ndarray | None
+    """(3,) N in the master's reference frame, as published (zeros unless ``state == "active"``); None when
+    unknown ("disconnected": nothing was sent, the dVRK may still hold an older wrench)."""
+    state: ForceState
+    saturated: bool = False
+    """The law hit ``max_force_n``."""
+
+    @property
+    def magnitude_n(self) -> float:
+        """|force|, N; NaN when unknown."""
+        return float("nan") if self.force_mtm is None else float(np.linalg.norm(self.force_mtm))
+
+    @property
+    def active(self) -> bool:
+        return self.state == "active"
+
+
+def commanded_force(force: FixtureForce, master: str, *, status: int = 0, connected: bool = True) -> CommandedForce:
+    """The record of ``force`` (what the publisher sends for a frame of ``status``): the law's "no_data" on a
+    frame with missing, corrupt or stale inputs (``INPUT_MISSING``) is recorded as "stale"; without a
+    connection the force is unknown ("disconnected")."""
+    if not connected:
+        return CommandedForce(master, None, "disconnected")
+    state = force.reason
+    if state == "no_data" and int(status) & int(INPUT_MISSING):
+        state = "stale"
+    vec = np.asarray(force.force_mtm, dtype=float).reshape(3).copy() if state == "active" else np.zeros(3)
+    return CommandedForce(master, vec, state, bool(force.saturated and state == "active"))
 
 
 def repulsion_n(distance_m, closing_mps, cfg: HapticsConfig):

@@ -411,6 +411,7 @@ class PerceptionLoop:
         self._subs_lock = threading.Lock()
         self._observers: list[LatestWorker] = []
         self._context_listeners: list[Callable[[LoopContext], None]] = []
+        self._result_hooks: list[tuple[str, Callable[[FrameResult], None]]] = []
         self._counters = _Counters()
         self._dropped_before = 0
         self.latest: FramePacket | None = None
@@ -598,6 +599,12 @@ class PerceptionLoop:
         self._observers.append(worker)
         return worker
 
+    def add_result_hook(self, fn: Callable[[FrameResult], None], *, name: str) -> None:
+        """Call ``fn(result)`` on the publishing thread for every frame, before it is published: what it sets on
+        the result reaches the telemetry, the session sink and the observers (the haptics publisher's commanded
+        forces, ``FrameResult.fixture``). Must be quick (microseconds); an exception is counted, never raised."""
+        self._result_hooks.append((name, fn))
+
     def add_context_listener(self, fn: Callable[[LoopContext], None]) -> None:
         """Call ``fn(context)`` whenever a source and pipeline become active (and now, if one is)."""
         self._context_listeners.append(fn)
@@ -726,6 +733,11 @@ class PerceptionLoop:
 
     def _publish(self, result: FrameResult, *, capture_wall_s: float, read_wall_s: float,
                  timing: FrameTiming | None = None) -> None:
+        for name, hook in self._result_hooks:
+            try:
+                hook(result)
+            except Exception as exc:
+                self._record_error(f"hook {name}", f"{type(exc).__name__}: {exc}")
         self._seq += 1
         packet = FramePacket(
             self._seq, result, capture_wall_s=capture_wall_s, read_wall_s=read_wall_s,

@@ -106,6 +106,23 @@ def contact_json(state: Any, *, known: bool) -> dict[str, Any] | None:
             "closing_mm_s": finite(state.closing_mps, 1e3, 1)}
 
 
+def haptics_json(fixture: Any) -> dict[str, Any] | None:
+    """The wrench commanded per master for the frame (``FrameResult.fixture``: server/haptics.py), for the page
+    and any telemetry client: ``{"psm1": {...}, "psm2": {...}}``, each ``master``, ``force_n`` [x, y, z] in the
+    master's reference frame (N; null when unknown: "disconnected"), ``magnitude_n``, ``state`` ("active", or
+    why zero: outside / stale / no_data / uncalibrated / no_direction / disabled / watchdog / disconnected,
+    ``pipeline.distance.fixture.FORCE_STATES``), ``active``, ``saturated``. None when no force output was
+    consulted."""
+    if fixture is None:
+        return None
+    out: dict[str, Any] = {}
+    for arm, f in zip(("psm1", "psm2"), fixture):
+        vec = None if f.force_mtm is None else [finite(float(c), 1.0, 4) for c in np.asarray(f.force_mtm).reshape(3)]
+        out[arm] = {"master": str(f.master), "force_n": vec, "magnitude_n": finite(f.magnitude_n, 1.0, 4),
+                    "state": str(f.state), "active": bool(f.active), "saturated": bool(f.saturated)}
+    return out
+
+
 def frame_json(result: FrameResult) -> dict[str, Any]:
     """The per-frame telemetry the page shows (distances in mm, JSON-safe: NaN becomes null)."""
     status = Status(result.status)
@@ -133,6 +150,7 @@ def frame_json(result: FrameResult) -> dict[str, Any]:
         },
         "stage_ms": {k: finite(v, 1.0, 2) for k, v in result.stage_ms.items()},
         "vessel_points": 0 if result.vessel_cloud_ecm is None else int(len(result.vessel_cloud_ecm)),
+        "haptics": haptics_json(result.fixture),  # the commanded wrench per master (docs/haptics.md)
         "messages": [str(m) for m in result.messages[:5]],
     }
 

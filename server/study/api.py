@@ -68,6 +68,7 @@ from starlette.requests import HTTPConnection
 
 from server.auth import require_token  # plainly: no module, no routes (fail closed)
 from server.study.store import (
+    FORCE_LIMIT_N,
     EVENT_KIND_PATTERN,
     INT32_MAX,
     LENGTH_LIMIT_M,
@@ -207,6 +208,9 @@ class SessionStart(BaseModel):
 
 
 Vec3 = Annotated[list[float | None], Field(min_length=3, max_length=3)]
+ForceStateIn = Literal["active", "outside", "stale", "no_data", "uncalibrated", "no_direction", "disabled", "watchdog",
+                       "disconnected"]
+"""``store.FORCE_STATES`` (a test checks both agree)."""
 
 
 class SampleIn(BaseModel):
@@ -228,6 +232,12 @@ class SampleIn(BaseModel):
     """Time to contact, s (null: not closing or no data)."""
     psm1_contact_level: Literal["warning", "clear", "no_data"] | None = None
     psm2_contact_level: Literal["warning", "clear", "no_data"] | None = None
+    psm1_force: Vec3 | None = None
+    psm2_force: Vec3 | None = None
+    """Wrench commanded to the master driving that PSM, [x, y, z] N in the master's frame (docs/haptics.md)."""
+    psm1_force_state: ForceStateIn | None = None
+    psm2_force_state: ForceStateIn | None = None
+    """"active" or why the force was zero (``store.FORCE_STATES``); required with a force."""
 
     @field_validator("t_s")
     @classmethod
@@ -255,6 +265,11 @@ class SampleIn(BaseModel):
     @classmethod
     def _fitness(cls, v: float | None) -> float | None:
         return _finite("fitness", v, 1.0, lo=0.0)
+
+    @field_validator("psm1_force", "psm2_force")
+    @classmethod
+    def _force(cls, v: list[float | None] | None, info: Any) -> list[float | None] | None:
+        return None if v is None else [_finite(f"{info.field_name} component (N)", c, FORCE_LIMIT_N) for c in v]
 
 
 class SampleBatch(BaseModel):

@@ -50,7 +50,10 @@ UNITS = {
     "t_s": "s, source clock (samples; events on the session's sample clock)",
     "wall_s / *_at_s": "s, POSIX time",
     "status": "frame status flags by name ('|'-joined; OK when none); status_code: the same as an integer",
-    "metrics": "SI: d_min_m, d_mean_m, path_length_m in m; execution_time_s in s",
+    "metrics": "SI: d_min_m, d_mean_m, path_length_m in m; execution_time_s in s; force_*_n in N, force_*_s in s, "
+               "force_impulse_ns in N s",
+    "force": "samples psm{1,2}_force_x/y/z/n: N, commanded to the master driving that PSM, in the master's frame; "
+             "psm{1,2}_force_state: active or why zero",
 }
 MEDIA_TYPES = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet", "json": "application/json", "zip": "application/zip"}
 
@@ -67,6 +70,7 @@ def _check_format(fmt: str) -> str:
 
 def metrics_frame(store: StudyStore, cfg: Any = None, *, session_ids: list[int] | None = None) -> pd.DataFrame:
     """Every stopped session's five metrics (SI units), one row per session."""
+    from server.study.force import session_force_for
     from server.study.report import session_metrics_for
 
     rows = []
@@ -77,12 +81,28 @@ def metrics_frame(store: StudyStore, cfg: Any = None, *, session_ids: list[int] 
             continue
         m = session_metrics_for(store, info.id, cfg)
         rows.append({"session_id": info.id, "subject_id": info.subject_id, "modality": info.modality,
-                     "round": info.round, "end_reason": info.end_reason, **m.to_dict()})
+                     "round": info.round, "end_reason": info.end_reason, **m.to_dict(),
+                     **force_columns(session_force_for(store, info.id, cfg))})
     from server.study.metrics import SessionMetrics
 
     cols = ["session_id", "subject_id", "modality", "round", "end_reason",
-            *[f.name for f in dataclasses.fields(SessionMetrics)]]
+            *[f.name for f in dataclasses.fields(SessionMetrics)], *FORCE_METRIC_COLUMNS]
     return pd.DataFrame(rows, columns=cols)
+
+
+FORCE_METRIC_COLUMNS: tuple[str, ...] = (
+    "force_peak_n", "force_mean_on_n", "force_on_s", "force_psm1_on_s", "force_psm2_on_s", "force_impulse_ns",
+    "force_n_recorded", "force_n_unknown",
+)
+"""The ``metrics`` table's force columns (server/study/force.py: N, s, N s)."""
+
+
+def force_columns(summary: Any) -> dict[str, Any]:
+    """A ``ForceSummary`` as the ``metrics`` table's ``force_*`` columns."""
+    d = summary.to_dict()
+    return {"force_peak_n": d["peak_n"], "force_mean_on_n": d["mean_on_n"], "force_on_s": d["on_s"],
+            "force_psm1_on_s": d["psm1_on_s"], "force_psm2_on_s": d["psm2_on_s"], "force_impulse_ns": d["impulse_ns"],
+            "force_n_recorded": d["n_recorded"], "force_n_unknown": d["n_unknown"]}
 
 
 def status_names(code: Any) -> str:
@@ -144,6 +164,7 @@ def _frame_bytes(frame: pd.DataFrame, fmt: str, table: str, *, metadata: dict[st
 
 def session_bytes(store: StudyStore, session_id: int, fmt: Format = "csv", cfg: Any = None) -> tuple[bytes, str]:
     """One session's export as ``(bytes, file name)``."""
+    from server.study.force import session_force_for
     from server.study.report import session_metrics_for
 
     _check_format(fmt)
@@ -153,6 +174,7 @@ def session_bytes(store: StudyStore, session_id: int, fmt: Format = "csv", cfg: 
     samples.insert(2, "modality", info.modality)
     samples.insert(3, "round", info.round)
     metrics = session_metrics_for(store, session_id, cfg).to_dict()
+    metrics["force"] = session_force_for(store, session_id, cfg).to_dict()
     meta = {
         "format": "safear-study-session",
         "version": EXPORT_VERSION,

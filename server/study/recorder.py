@@ -279,6 +279,7 @@ class StudyRecorder:
                     wall_s=wall,
                     segment=state.segment,
                     **contact_fields(result),
+                    **force_fields(result),
                 )
                 state.last_idx, state.last_t, state.segment_started = state.next_idx, stamp, False
                 state.next_idx += 1
@@ -602,4 +603,18 @@ def contact_fields(result: Any) -> dict[str, Any]:
         c = getattr(result, f"contact_{arm}", None)
         out[f"{arm}_ttc_s"] = None if c is None else c.ttc_s
         out[f"{arm}_contact_level"] = None if c is None else c.level
+    return out
+
+
+def force_fields(result: Any) -> dict[str, Any]:
+    """``sample_row`` keywords of a frame's commanded wrenches (``FrameResult.fixture``, server/haptics.py): the
+    (3,) force in N (None when unknown) and the state per master; None for both when no force output was
+    consulted (never invented)."""
+    fixture = getattr(result, "fixture", None)
+    out: dict[str, Any] = {}
+    for k, arm in enumerate(("psm1", "psm2")):
+        f = None if fixture is None else fixture[k]
+        vec = None if f is None or f.force_mtm is None else tuple(float(v) for v in f.force_mtm)
+        out[f"{arm}_force"] = vec
+        out[f"{arm}_force_state"] = None if f is None else f.state
     return out

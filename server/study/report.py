@@ -32,6 +32,7 @@ from typing import Any, Literal
 import numpy as np
 
 from pipeline.jsonsafe import finite_or_none
+from server.study.force import ForceSummary, session_force_for
 from server.study.metrics import SessionMetrics, session_metrics
 from server.study.modalities import LABELS, MODALITIES, PAPER_PAIR
 from server.study.stats import (
@@ -71,6 +72,8 @@ METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("s_p", "Overall path", "S_p", "cm", "path_length_m", 100.0, 2),
     MetricSpec("t_exe", "Execution time", "T_exe", "s", "execution_time_s", 1.0, 2),
 )
+FORCE_FIGURES: tuple[str, ...] = ("peak_n", "mean_on_n", "on_s", "impulse_ns")
+"""The force figures the report shows per modality and session (``ForceSummary`` fields: N, N, s, N s)."""
 SUS_KEY = "sus"
 PLOT_NAMES: tuple[str, ...] = ("user_results", *(f"box_{m.key}" for m in METRICS), "sus", "modalities")
 MODALITY_LABEL = {**LABELS, "ar": "AR (Experiment)"}
@@ -127,6 +130,8 @@ class SubjectRow:
     sessions: dict[str, SessionInfo] = field(default_factory=dict)
     metrics: dict[str, SessionMetrics] = field(default_factory=dict)
     sus: dict[str, float] = field(default_factory=dict)
+    forces: dict[str, ForceSummary] = field(default_factory=dict)
+    """Per modality: the commanded force of the analysed session (server/study/force.py)."""
 
     @property
     def paired(self) -> bool:
@@ -230,7 +235,26 @@ class StudyResults:
             "correction": HOLM,
             "comparisons": self.comparison_rows(),
             "omnibus": [o.to_dict() for o in self.omnibus.values()],
+            "force": self.force_table(),
         }
+
+    def force_table(self) -> list[dict[str, Any]]:
+        """Per modality run: mean over its analysed sessions of each force figure (N, s, N s), the sessions with
+        a force record, and how many (master, sample) records had no known force."""
+        out = []
+        for modality in MODALITIES:
+            sums = [r.forces[modality] for r in self.subjects if modality in r.forces]
+            if not sums:
+                continue
+            known = [f for f in sums if f.n_recorded]
+            row: dict[str, Any] = {"modality": modality, "label": LABELS[modality], "sessions": len(sums),
+                                   "recorded_sessions": len(known),
+                                   "unknown_records": int(sum(f.n_unknown for f in sums))}
+            for key in FORCE_FIGURES:
+                vals = [getattr(f, key) for f in known if math.isfinite(getattr(f, key))]
+                row[key] = finite_or_none(float(np.mean(vals))) if vals else None
+            out.append(row)
+        return out
 
 
 def _keys() -> list[tuple[str, str, str, int]]:
@@ -330,6 +354,7 @@ def analyse_study(store: StudyStore, cfg: Any = None, *, round: RoundChoice = "l
         row = rows.setdefault(subject, SubjectRow(subject))
         row.sessions[modality] = info
         row.metrics[modality] = session_metrics_for(store, info.id, cfg)
+        row.forces[modality] = session_force_for(store, info.id, cfg)
     for (subject, modality), rec in store.latest_sus().items():
         rows.setdefault(subject, SubjectRow(subject)).sus[modality] = rec.score
     subjects = [rows[k] for k in sorted(rows)]
@@ -652,6 +677,17 @@ def write_csvs(results: StudyResults, out_dir: Path) -> list[Path]:
                 + ([m.no_data_psm1, m.no_data_psm2, m.n_segments] if m else [None, None, None])
             )
     _write_csv(per_subject, header, rows)
+    force = out_dir / "force.csv"
+    _write_csv(
+        force,
+        ["subject_id", "modality", "session_id", "n_samples", "force_peak_n", "force_mean_on_n", "force_on_s",
+         "force_psm1_on_s", "force_psm2_on_s", "force_impulse_ns", "n_recorded", "n_unknown", "states"],
+        [[row.subject_id, modality, row.sessions[modality].id, f.n_samples, finite_or_none(f.peak_n),
+          finite_or_none(f.mean_on_n), f.on_s, f.psm1_on_s, f.psm2_on_s, f.impulse_ns, f.n_recorded, f.n_unknown,
+          " ".join(f"{k}={v}" for k, v in f.states.items())]
+         for row in results.subjects for modality in MODALITIES
+         if (f := row.forces.get(modality)) is not None and modality in row.sessions],
+    )
     sus = out_dir / "sus.csv"
     extra = [m for m in results.modalities.get(SUS_KEY, []) if m not in PAPER_PAIR]
     _write_csv(
@@ -660,7 +696,7 @@ def write_csvs(results: StudyResults, out_dir: Path) -> list[Path]:
         [[r.subject_id, r.sus.get("control"), r.sus.get("ar"), r.sus_paired, *(r.sus.get(m) for m in extra)]
          for r in results.subjects if r.sus],
     )
-    return [summary, comparisons, per_subject, sus]
+    return [summary, comparisons, per_subject, force, sus]
 
 
 def report_markdown(results: StudyResults) -> str:
@@ -739,6 +775,7 @@ def report_markdown(results: StudyResults) -> str:
                 f"| {row.subject_id} | {MODALITY_LABEL[modality]} | {s.id if s else '–'} | {s.round if s else '–'} | "
                 + " | ".join(cells) + f" | {_fmt(sus, 1)} | {no_data} |"
             )
+    lines += _force_markdown(results)
     if results.excluded:
         lines += ["", "## Not in the paired analysis", ""] + [f"- {e}" for e in results.excluded]
     lines += [
@@ -748,11 +785,35 @@ def report_markdown(results: StudyResults) -> str:
         "- `summary.csv`: the table above with standard deviations and the Wilcoxon statistic.",
         "- `comparisons.csv`: every pair of the modalities run, per metric, with the Holm-adjusted p.",
         "- `subjects.csv`: per subject and modality (metrics in cm / s, SUS).",
+        "- `force.csv`: the commanded force per subject and modality (N, s, N s).",
         "- `sus.csv`: SUS score per subject and modality.",
         "- `user_results.{png,svg}`, `box_<metric>.{png,svg}`, `sus.{png,svg}`: the figures.",
         "",
     ]
     return "\n".join(lines)
+
+
+def _force_markdown(results: StudyResults) -> list[str]:
+    """What the subjects felt: the commanded force per modality (server/study/force.py)."""
+    rows = results.force_table()
+    if not any(r["recorded_sessions"] for r in rows):
+        return ["", "## Force feedback", "", "No analysed session has a force record (sessions recorded before "
+                "migration 0005, or by remote clients that send none)."]
+    lines = [
+        "", "## Force feedback (what the subjects felt)", "",
+        "The wrench the console commanded to each master per frame (docs/haptics.md), per analysed session, "
+        "averaged over the sessions of each modality: peak force, mean force while the fixture pushed, time with "
+        "force on (either master; each sample holds until the next, at most the watchdog), impulse (both masters). "
+        "Control and AR record zero force (\"disabled\").", "",
+        "| Modality | Sessions (with a force record) | Peak (N) | Mean while on (N) | Time on (s) | Impulse (N s) "
+        "| Records without a known force |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(f"| {MODALITY_LABEL[r['modality']]} | {r['sessions']} ({r['recorded_sessions']}) | "
+                     f"{_fmt(r['peak_n'], 3)} | {_fmt(r['mean_on_n'], 3)} | {_fmt(r['on_s'], 2)} | "
+                     f"{_fmt(r['impulse_ns'], 3)} | {r['unknown_records']} |")
+    return lines
 
 
 def _comparisons_markdown(results: StudyResults) -> list[str]:

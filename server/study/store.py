@@ -94,7 +94,7 @@ DETAIL_MAX_BYTES = 16384
 """Bounds of an event's ``detail`` (nesting depth, JSON size): a deeper or larger one is refused at the door."""
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
-HEAD_REVISION = "0004"
+HEAD_REVISION = "0005"
 """The newest migration (a test checks it against Alembic's head). A database already there opens without
 importing Alembic, which keeps a restarting logging process quick."""
 
@@ -270,6 +270,20 @@ class Sample(Base):
     psm2_contact_level: Mapped[str | None] = mapped_column(String(8), nullable=True)
     """Warning state computed for the frame: "warning", "clear" or "no_data"; NULL when not recorded (rows
     from before migration 0003, remote clients that send none)."""
+    psm1_force_x: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm1_force_y: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm1_force_z: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm1_force_n: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm1_force_state: Mapped[str | None] = mapped_column(String(12), nullable=True)
+    psm2_force_x: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm2_force_y: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm2_force_z: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm2_force_n: Mapped[float | None] = mapped_column(Float, nullable=True)
+    psm2_force_state: Mapped[str | None] = mapped_column(String(12), nullable=True)
+    """The wrench commanded to the master driving that PSM for the frame (virtual fixture, docs/haptics.md):
+    force in the master's reference frame, N, its magnitude, and the state ("active", or why it was zero:
+    ``FORCE_STATES``). NULL when not recorded (rows from before migration 0005, remote clients that send
+    none); the vector is NULL with state "disconnected" (nothing could be sent: what the MTM held is unknown)."""
 
 
 class Event(Base):
@@ -406,6 +420,25 @@ class SessionArrays:
         return int(self.t_s.shape[0])
 
 
+@dataclass(frozen=True)
+class ForceArrays:
+    """One session's commanded forces, in sample order (``StudyStore.force_arrays``)."""
+
+    t_s: np.ndarray
+    """(N,) float64 s, source clock."""
+    segment: np.ndarray
+    """(N,) int64 timeline segments."""
+    psm1_force_n: np.ndarray
+    psm2_force_n: np.ndarray
+    """(N,) float64 N, |force| on the master driving PSM1 / PSM2; NaN where unknown or not recorded."""
+    psm1_state: np.ndarray
+    psm2_state: np.ndarray
+    """(N,) object: ``FORCE_STATES`` values, None where not recorded."""
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
 def sample_row(
     session_id: int,
     idx: int,
@@ -424,6 +457,10 @@ def sample_row(
     psm2_ttc_s: float | None = None,
     psm1_contact_level: str | None = None,
     psm2_contact_level: str | None = None,
+    psm1_force: Sequence[float | None] | None = None,
+    psm2_force: Sequence[float | None] | None = None,
+    psm1_force_state: str | None = None,
+    psm2_force_state: str | None = None,
 ) -> dict[str, Any]:
     """A ``samples`` row as a dict (NaN/inf -> NULL). Tips are (3,) m in ecm, or None when unknown.
 
@@ -455,10 +492,54 @@ def sample_row(
             raise StudyStoreError(f"{where}: {name} tip must have 3 coordinates, got {len(values)}")
         values = tuple(check_float(f"{where}: {name}_tip", v, limit=LENGTH_LIMIT_M) for v in values)
         row[f"{name}_tip_x"], row[f"{name}_tip_y"], row[f"{name}_tip_z"] = values
+    for name, force, state in (("psm1", psm1_force, psm1_force_state), ("psm2", psm2_force, psm2_force_state)):
+        row.update(force_columns(f"{where}: {name}", name, force, state))
     return row
 
 
+def force_columns(where: str, arm: str, force: Sequence[float | None] | None, state: str | None) -> dict[str, Any]:
+    """The five ``samples`` force columns of one master: (3,) N in its frame (None unknown) and the state.
+
+    The magnitude is computed here (one definition). Checked: components within ``FORCE_LIMIT_N``, the state
+    one of ``FORCE_STATES``, a force only with a state, and no non-zero force unless the state is "active"
+    (a zeroed state with a force would be a lie about what the hand felt)."""
+    state = check_force_state(f"{where}_force_state", state)
+    values = (None, None, None) if force is None else tuple(force)
+    if len(values) != 3:
+        raise StudyStoreError(f"{where}_force must have 3 components (N), got {len(values)}")
+    values = tuple(check_float(f"{where}_force", v, limit=FORCE_LIMIT_N) for v in values)
+    known = all(v is not None for v in values)
+    if any(v is not None for v in values) and not known:
+        raise StudyStoreError(f"{where}_force must have all 3 components or none")
+    if known and state is None:
+        raise StudyStoreError(f"{where}_force needs its {arm}_force_state")
+    magnitude = math.sqrt(sum(v * v for v in values)) if known else None
+    if magnitude is not None and magnitude > FORCE_LIMIT_N:
+        raise StudyStoreError(f"{where}_force is {magnitude:g} N; at most {FORCE_LIMIT_N:g} N")
+    if magnitude and state != "active":
+        raise StudyStoreError(f"{where}_force is {magnitude:g} N but its state is {state!r} (a zeroed force is 0)")
+    return {f"{arm}_force_x": values[0], f"{arm}_force_y": values[1], f"{arm}_force_z": values[2],
+            f"{arm}_force_n": magnitude, f"{arm}_force_state": state}
+
+
 # ------------------------------------------------------------------------------------------ store
+
+
+FORCE_STATES: tuple[str, ...] = ("active", "outside", "stale", "no_data", "uncalibrated", "no_direction", "disabled",
+                                 "watchdog", "disconnected")
+"""``samples.psm{1,2}_force_state`` values: ``pipeline.distance.fixture.FORCE_STATES`` (written out here so the
+store stays importable without the pipeline; a test checks both agree)."""
+FORCE_LIMIT_N = 10.0 + 1e-6
+"""|force| beyond this is not a fixture's force: the configuration caps ``[haptics] max_force_n`` at 10 N."""
+
+
+def check_force_state(name: str, value: Any) -> str | None:
+    """A force state or None; anything else raises ``StudyStoreError`` naming the field."""
+    if value is None:
+        return None
+    if value not in FORCE_STATES:
+        raise StudyStoreError(f"{name} must be one of {', '.join(FORCE_STATES)} (or null), got {value!r}")
+    return str(value)
 
 
 CONTACT_LEVELS = ("warning", "clear", "no_data")
@@ -518,8 +599,17 @@ def run_migrations(engine: Engine, revision: str = "head", *, downgrade: bool = 
             # documented procedure: off, migrate, foreign_key_check, on).
             conn.exec_driver_sql("PRAGMA foreign_keys=OFF")
             conn.commit()
+        raw = conn.connection.dbapi_connection if sqlite else None
+        isolation = getattr(raw, "isolation_level", None)
         try:
             with conn.begin():
+                if sqlite:
+                    # Python's sqlite3 opens its implicit transaction only before INSERT/UPDATE/DELETE, so the
+                    # CREATE TABLE of a batch rebuild would run (and stay) outside it: a migration that fails
+                    # later left its temporary table behind. An explicit BEGIN makes the whole migration one
+                    # transaction (the driver's commit()/rollback() end it).
+                    raw.isolation_level = None
+                    conn.exec_driver_sql("BEGIN")
                 cfg.attributes["connection"] = conn
                 (command.downgrade if downgrade else command.upgrade)(cfg, revision)
                 if sqlite:
@@ -528,6 +618,7 @@ def run_migrations(engine: Engine, revision: str = "head", *, downgrade: bool = 
                         raise StudyStoreError(f"migration to {revision} would break {len(broken)} references: {broken[:3]}")
         finally:
             if sqlite:
+                raw.isolation_level = isolation
                 conn.exec_driver_sql("PRAGMA foreign_keys=ON")
                 conn.commit()
 
@@ -887,6 +978,25 @@ class StudyStore:
             status=np.nan_to_num(data[:, 11]).astype(np.int64),
             idx=data[:, 0].astype(np.int64),
             segment=np.nan_to_num(data[:, 12]).astype(np.int64),
+        )
+
+    def force_arrays(self, session_id: int) -> ForceArrays:
+        """The session's commanded forces (migration 0005) as arrays, ordered by sample number."""
+        cols = [Sample.t_s, Sample.segment, Sample.psm1_force_n, Sample.psm2_force_n,
+                Sample.psm1_force_state, Sample.psm2_force_state]
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(*cols).where(Sample.session_id == _sid(session_id)).order_by(Sample.idx)
+            ).all()
+        rows = [tuple(r) for r in rows]
+        num = np.array([(r[0], r[1], r[2], r[3]) for r in rows], dtype=np.float64).reshape(len(rows), 4)
+        return ForceArrays(
+            t_s=num[:, 0].copy(),
+            segment=np.nan_to_num(num[:, 1]).astype(np.int64),
+            psm1_force_n=num[:, 2].copy(),
+            psm2_force_n=num[:, 3].copy(),
+            psm1_state=np.array([r[4] for r in rows], dtype=object),
+            psm2_state=np.array([r[5] for r in rows], dtype=object),
         )
 
     # ------------------------------------------------------------------------------ events

@@ -405,3 +405,127 @@ def test_live_only_source_gate():
     loop.source_spec = "rosbridge:ws://dvrk:9090"
     loop.sessions.modality = "control"
     assert gate() == "modality control"
+
+
+def test_command_records_what_is_sent(bridge):
+    """``command(result)``: the force the wire carries for the frame, per master, with the state of each: active,
+    outside, stale (a stale frame: the law's no_data), no_data (unknown distance), disabled (gate), disconnected."""
+    from pipeline.distance.fixture import CommandedForce
+
+    class Sessions:
+        modality = None
+
+    sessions = Sessions()
+    pub = HapticsPublisher(HCFG, f"ws://127.0.0.1:{bridge.port}", gate=modality_gate(sessions))
+    try:
+        assert pub.wait_connected(5.0)
+        monitor = ContactMonitor(ContactConfig())
+        res = frame(0, 0.0, 0.004, 0.05, monitor)
+        c1, c2 = pub.command(res)
+        assert isinstance(c1, CommandedForce) and (c1.master, c2.master) == ("MTMR", "MTML")
+        assert c1.state == "active" and c1.magnitude_n == pytest.approx(200.0 * 0.006, abs=1e-9)
+        np.testing.assert_allclose(c1.force_mtm, 1.2 * AWAY1, atol=1e-9)
+        assert c2.state == "outside" and c2.magnitude_n == 0.0
+        start = time.monotonic()
+        assert wait_for(lambda: any(np.allclose(f, c1.force_mtm) for _, f in wrenches(bridge, TOPIC1, start - 1.0)))
+        stale = frame(1, 1 / 30, 0.004, 0.004, monitor, fresh=False, status=Status.STALE)
+        assert [c.state for c in pub.command(stale)] == ["stale", "stale"]
+        unknown = frame(2, 2 / 30, 0.004, 0.004, monitor)
+        unknown.psm2 = InstrumentDistance()
+        unknown.contact_psm2 = monitor(2 / 30, unknown.psm1, unknown.psm2, fresh=True)[1]
+        assert pub.command(unknown)[1].state == "no_data"
+        sessions.modality = "ar"
+        c1, _ = pub.command(frame(3, 3 / 30, 0.004, 0.004, monitor))
+        assert c1.state == "disabled" and c1.magnitude_n == 0.0 and not c1.active
+    finally:
+        pub.close()
+    offline = HapticsPublisher(HCFG, "ws://127.0.0.1:9", connect=False)
+    c1, c2 = offline.command(frame(0, 0.0, 0.004, 0.004, ContactMonitor(ContactConfig())))
+    assert c1.state == c2.state == "disconnected" and c1.force_mtm is None and np.isnan(c1.magnitude_n)
+
+
+def test_telemetry_carries_the_commanded_wrench():
+    import json
+
+    from pipeline.distance.fixture import CommandedForce
+    from server.console.wire import frame_json
+
+    res = frame(0, 0.0, 0.004, 0.05, ContactMonitor(ContactConfig()))
+    assert frame_json(res)["haptics"] is None  # no force output consulted
+    res.fixture = (CommandedForce("MTMR", np.array([0.0, -1.2, 0.0]), "active"),
+                   CommandedForce("MTML", None, "disconnected"))
+    doc = json.loads(json.dumps(frame_json(res), allow_nan=False))  # strict JSON
+    h = doc["haptics"]
+    assert h["psm1"] == {"master": "MTMR", "force_n": [0.0, -1.2, 0.0], "magnitude_n": 1.2, "state": "active",
+                         "active": True, "saturated": False}
+    assert h["psm2"]["force_n"] is None and h["psm2"]["magnitude_n"] is None and h["psm2"]["state"] == "disconnected"
+
+
+def test_console_frames_carry_the_force_in_telemetry_and_study_sample(bridge, tmp_path):
+    """On a real PerceptionLoop: every published frame's telemetry and study sample hold the force commanded
+    for it; a console without force output records zero force, "disabled"; a stall is logged as an event."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from console_fakes import fake_factories
+
+    from server.console.loop import PerceptionLoop
+    from server.sessions import SessionManager
+    from server.study.recorder import StudyRecorder
+    from server.study.store import StudyStore
+
+    src_f, _, _ = fake_factories()
+    monitor = ContactMonitor(ContactConfig())
+
+    def pipeline_factory(cfg, source):
+        def run(f):
+            return frame(f.seq, f.stamp_s, 0.004, 0.05, monitor)
+        run.calibration = None
+        return run
+
+    url = f"ws://127.0.0.1:{bridge.port}"
+    store = StudyStore(f"sqlite:///{tmp_path / 'study.db'}")
+    recorder = StudyRecorder(store)
+    for enabled in (True, False):
+        cfg = SafeARConfig().updated({"haptics": {"enabled": enabled, "rosbridge_url": url, "live_only": False}})
+        sessions = SessionManager(recorder)
+        loop = PerceptionLoop(cfg, "fake:30", source_factory=src_f, pipeline_factory=pipeline_factory,
+                              sessions=sessions)
+        pub = attach_haptics(loop, cfg, source="fake:30")
+        try:
+            assert (pub is not None) == enabled
+            if pub is not None:
+                assert pub.wait_connected(5.0)
+            sid = sessions.start("S01", "haptic" if enabled else "ar", 1, source="fake:30", config_snapshot={}).id
+            loop.start()
+            assert wait_for(lambda: sessions.frames_recorded >= 10, 10.0)
+            h = loop.latest.summary["haptics"]
+            if enabled:
+                # 200 N/m x 6 mm of penetration (the contact filter's residual speed adds a few mN)
+                assert h["psm1"]["state"] == "active" and h["psm1"]["magnitude_n"] == pytest.approx(1.2, abs=5e-3)
+                assert h["psm2"]["state"] == "outside"
+            else:
+                assert h["psm1"]["state"] == h["psm2"]["state"] == "disabled" and h["psm1"]["magnitude_n"] == 0.0
+            loop.stop()
+            if pub is not None:  # the loop stopped: SafeAR "stalls", the watchdog zeroes and says so
+                assert wait_for(lambda: pub.stats["watchdog_trips"] >= 1, 2.0)
+            sessions.stop()
+        finally:
+            loop.stop()
+            if pub is not None:
+                pub.close()
+        df = store.table_frame("samples", session_id=sid)
+        assert len(df) >= 10
+        if enabled:
+            assert (df["psm1_force_state"] == "active").all()
+            assert df["psm1_force_n"].to_numpy() == pytest.approx(1.2, abs=5e-3)
+            # Along AWAY1, in the frame PSM1 reports in (the fake source's hand-hand rotation), as on the wire.
+            R = np.eye(3) if pub._R_psm1_ecm is None else pub._R_psm1_ecm
+            vec = df[["psm1_force_x", "psm1_force_y", "psm1_force_z"]].to_numpy()
+            np.testing.assert_allclose(vec, df["psm1_force_n"].to_numpy()[:, None] * (R @ AWAY1)[None], atol=1e-9)
+            assert (df["psm2_force_state"] == "outside").all() and (df["psm2_force_n"] == 0.0).all()
+            assert [e["kind"] for e in store.session_events(sid)].count("haptics_watchdog") == 1
+        else:
+            assert (df["psm1_force_state"] == "disabled").all() and (df["psm1_force_n"] == 0.0).all()
+    recorder.close()
+    store.close()

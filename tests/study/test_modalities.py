@@ -14,7 +14,7 @@ from scipy import stats
 from server.study.modalities import MODALITIES, check_sql, modality_problem
 from server.study.report import analyse_study, report_markdown, write_report
 from server.study.stats import holm_adjust, pairwise_holm
-from server.study.store import StudyStore, StudyStoreError, current_revision, run_migrations, sample_row
+from server.study.store import HEAD_REVISION, StudyStore, StudyStoreError, current_revision, run_migrations, sample_row
 
 GOOD = [4, 2, 4, 1, 4, 2, 5, 1, 4, 2]
 
@@ -79,7 +79,7 @@ def test_migration_0004_keeps_rows_renames_constraints_and_guards_the_downgrade(
         conn.execute(text("INSERT INTO events (session_id, t_s, wall_s, kind) VALUES (1, 0.0, 1000.0, 'start')"))
     engine.dispose()
     with StudyStore(url, create=False) as store:  # opens and migrates in place
-        assert current_revision(store.engine) == "0004"
+        assert current_revision(store.engine) == HEAD_REVISION  # 0004 and what came after it (0005: forces)
         assert store.sample_count(1) == 5 and store.get_session(1).modality == "ar"
         checks = inspect(store.engine).get_check_constraints("sessions")
         assert [c["name"] for c in checks] == ["ck_sessions_modality"]
@@ -94,7 +94,7 @@ def test_migration_0004_keeps_rows_renames_constraints_and_guards_the_downgrade(
                 assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # back on after migrating
         with pytest.raises(RuntimeError, match="haptic modality"):
             run_migrations(store.engine, "0002", downgrade=True)  # would lose the AR+Haptic session
-        assert current_revision(store.engine) == "0004"
+        assert current_revision(store.engine) == HEAD_REVISION  # rolled back as a whole
         with store.engine.begin() as conn:
             conn.execute(text("DELETE FROM events WHERE session_id = :s"), {"s": sid})
             conn.execute(text("DELETE FROM sessions WHERE id = :s"), {"s": sid})
