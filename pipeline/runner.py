@@ -457,6 +457,7 @@ class Pipeline:
                         status=per.status,
                         executor=self._worker(),
                         contact=contact,
+                        tools=self._tool_models(frame, per.status) if self.cfg.overlay.tools else None,
                     ),
                 )
                 if out is not None:
@@ -490,6 +491,23 @@ class Pipeline:
             contact_psm1=contact[0],
             contact_psm2=contact[1],
         )
+
+    def _tool_models(self, frame: StereoFrame, status: Status) -> tuple:
+        """(PSM1, PSM2) instrument models for the overlay: the capsules the distance stage measures from (ecm,
+        PSM1 through the hand-hand transform); None for an arm whose kinematics are missing."""
+        out = []
+        for arm, kin, flag in (("psm1", frame.psm1, Status.PSM1_KINEMATICS_MISSING),
+                               ("psm2", frame.psm2, Status.PSM2_KINEMATICS_MISSING)):
+            caps = None
+            if not status & flag:
+                try:  # a model that cannot be built is not drawn; it must not cost the frame its overlay
+                    T = np.asarray(self.calibration.T_psm2_psm1, float)
+                    tip, rcm = correct_psm1(T, kin) if arm == "psm1" else (kin.tip_ecm, kin.rcm_ecm)
+                    caps = self.tools.capsules(arm, kin, tip, rcm, T[:3, :3] if arm == "psm1" else None)
+                except Exception:
+                    caps = None
+            out.append(caps)
+        return tuple(out)
 
     def _update_search_range(self, per: Perceived) -> None:
         sr = estimate_search_range(per.rect_left, per.rect_right, self.cfg.disparity,

@@ -24,6 +24,7 @@ from pipeline.geometry.transforms import transform_points
 from pipeline.registration.preop import PreopModel
 from pipeline.rendering.contact_badge import draw_contact_badge
 from pipeline.rendering.gauges import GaugePainter, distance_colour
+from pipeline.rendering.tool_overlay import ToolOverlay
 from pipeline.types import InstrumentDistance, Status, uncalibrated_arms
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -52,6 +53,9 @@ class OverlayConfig(BaseModel):
     """Model colour while the frame is stale (its distances cannot be trusted)."""
     gauge_width_frac: float = 0.22
     """Gauge panel width as a fraction of the image width."""
+    tools: bool = True
+    """Draw each arm's instrument model (shaft, wrist, jaws) as thin outlines, its nearest part marked
+    (pipeline/rendering/tool_overlay.py; measured well under 1 ms a frame, docs/instruments.md)."""
 
 
 def project_points(points_ecm: np.ndarray, T_rect_ecm: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -238,6 +242,7 @@ class OverlayRenderer:
         self._gauge_left = GaugePainter(gw, "L PSM2", self.cfg)
         self._gauge_right = GaugePainter(gw, "R PSM1", self.cfg)
         self._margin = max(4, self.size[0] // 100)
+        self.tool_overlay = ToolOverlay(self.K, self.size, self.T_rect_ecm, self.T_rrect_lrect, self.cfg)
 
     # ------------------------------------------------------------------ layout
     def gauge_rect(self, side: str) -> tuple[int, int, int, int]:
@@ -368,6 +373,7 @@ class OverlayRenderer:
         show_gauges: bool = True,
         executor: Executor | None = None,
         contact: tuple | None = None,
+        tools: tuple | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Render one frame.
 
@@ -382,6 +388,8 @@ class OverlayRenderer:
                 rasteriser is numpy, which releases the GIL inside its array operations).
             contact: (PSM1, PSM2) ``ContactState`` (pipeline/distance/contact.py): a TTC / warning strip under
                 each gauge (pipeline/rendering/contact_badge.py); None draws none.
+            tools: (PSM1, PSM2) instrument models (``Capsules`` in ecm, None for an arm without fresh
+                kinematics): outlines and the nearest part (pipeline/rendering/tool_overlay.py); not on stale frames.
         Returns:
             (left, right) new BGR uint8 images with the model, gauges and NO DATA marks.
         """
@@ -406,6 +414,8 @@ class OverlayRenderer:
         def draw_eye(img: np.ndarray, eye: str) -> np.ndarray:
             if draw_model:
                 self._draw_model(img, self.T_rect_preop(T_ecm_preop, eye), colour)
+            if tools is not None and self.cfg.tools and not stale:  # the instrument models (issue 20)
+                self.tool_overlay.draw(img, eye, tools, (psm1, psm2), status)
             if show_gauges:
                 for side, d in (("left", psm2), ("right", psm1)):
                     x, y, _, _ = self.gauge_rect(side)
