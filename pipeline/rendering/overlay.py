@@ -242,7 +242,9 @@ class OverlayRenderer:
         self._gauge_left = GaugePainter(gw, "L PSM2", self.cfg)
         self._gauge_right = GaugePainter(gw, "R PSM1", self.cfg)
         self._margin = max(4, self.size[0] // 100)
-        self.tool_overlay = ToolOverlay(self.K, self.size, self.T_rect_ecm, self.T_rrect_lrect, self.cfg)
+        self.tool_overlay = ToolOverlay(self.K, self.size, self.T_rect_ecm, self.T_rrect_lrect, self.cfg, keep_out=[
+            (x, y, w, h + self.uncalibrated_rect(side)[3] + max(12, h // 5) + 4)  # gauge, UNCALIBRATED, contact strip
+            for side in ("left", "right") for x, y, w, h in [self.gauge_rect(side)]])
 
     # ------------------------------------------------------------------ layout
     def gauge_rect(self, side: str) -> tuple[int, int, int, int]:

@@ -47,10 +47,14 @@ class ToolOverlay:
         K: (3, 3) rectified intrinsics at the working size. size: (width, height) px.
         T_rect_ecm: (4, 4) ecm -> rectified left camera. T_rrect_lrect: (4, 4) rectified left -> right camera.
         cfg: ``OverlayConfig`` (the distance colours).
+        keep_out: regions left untouched (the gauges).
     """
 
     def __init__(self, K: np.ndarray, size: tuple[int, int], T_rect_ecm: np.ndarray, T_rrect_lrect: np.ndarray,
-                 cfg: Any) -> None:
+                 cfg: Any, *, keep_out: Sequence[tuple[int, int, int, int]] = ()) -> None:
+        self.keep_out = [tuple(int(v) for v in r) for r in keep_out]
+        """(x, y, w, h) px regions never drawn over (the gauge panels and the strips under them: a gauge reads
+        the same whatever instrument passes behind it)."""
         self.K = np.asarray(K, np.float64)
         self.size = (int(size[0]), int(size[1]))
         self.cfg = cfg
@@ -111,6 +115,9 @@ class ToolOverlay:
                 if caps is not None and len(caps) and not uncalibrated[arm]]
         if not arms:
             return
+        h, w = image.shape[:2]
+        kept = [(y0, x0, image[y0:y0 + rh, x0:x0 + rw].copy()) for x0, y0, rw, rh in self.keep_out
+                if 0 <= x0 < w and 0 <= y0 < h]
         # Both arms' capsules in one projection (the cost is numpy's per-call overhead, not the arithmetic).
         polys = self._outlines(np.concatenate([c.a for _, c, _ in arms]), np.concatenate([c.b for _, c, _ in arms]),
                                np.concatenate([c.radius for _, c, _ in arms]), eye)
@@ -143,6 +150,8 @@ class ToolOverlay:
                 self._closest_pair(image, eye, dist, shift)
         if plain:  # one call for every plain outline; 8-connected: anti-aliasing cost 4x as much for 1 px lines
             cv2.polylines(image, plain, True, TOOL_BGR, self._thin, cv2.LINE_8, shift)
+        for y0, x0, roi in kept:
+            image[y0:y0 + roi.shape[0], x0:x0 + roi.shape[1]] = roi
 
     def _closest_pair(self, image: np.ndarray, eye: str, dist: InstrumentDistance, shift: int) -> None:
         if dist.point_on_vessel_ecm is None:

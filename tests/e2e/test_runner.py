@@ -198,7 +198,8 @@ def test_unreadable_mesh_file_keeps_the_loop_running(tmp_path, cfg, sim_source, 
         assert r.psm2.source == "cloud" and r.psm2.known  # the cloud distance needs no model
         assert r.registration.T_ecm_preop is None
         ref = pipe.renderer(r.plain_left, r.plain_right, T_ecm_preop=None, psm1=r.psm1, psm2=r.psm2,
-                            status=r.status, contact=(r.contact_psm1, r.contact_psm2))
+                            status=r.status, contact=(r.contact_psm1, r.contact_psm2),
+                            tools=pipe._tool_models(frame, r.status))  # with the instrument models (issue 20)
         np.testing.assert_array_equal(r.overlay_left, ref[0])   # the NO PRE-OP MODEL overlay, nothing else
         yellow = (r.overlay_left[..., 1] > 150) & (r.overlay_left[..., 2] > 200) & (r.overlay_left[..., 0] < 60)
         assert np.count_nonzero(yellow[: int(0.2 * yellow.shape[0])]) > 100  # the banner's text and frame
