@@ -61,6 +61,7 @@ class ToolOverlay:
         T = np.asarray(T_rect_ecm, np.float64)
         self.T_cam_ecm = {"left": T, "right": np.asarray(T_rrect_lrect, np.float64) @ T}
         self._thin = max(1, int(round(self.size[0] / 640)))
+        self._memo: tuple | None = None
 
     # ------------------------------------------------------------------ geometry
     def project(self, points_ecm: np.ndarray, eye: str = "left") -> tuple[np.ndarray, np.ndarray]:
@@ -105,62 +106,85 @@ class ToolOverlay:
         return int(np.argmin(gap))
 
     # ------------------------------------------------------------------ drawing
+    def _plan(self, tools: Sequence[Any], distances: Sequence[InstrumentDistance], status: int) -> tuple | None:
+        """What to draw, the same for both eyes (computed once per frame: the two eyes' calls share it):
+        the capsules' ends and radii stacked, each arm's outline groups with their colours and widths, and the
+        closest pairs' points."""
+        key = (id(tools), id(distances[0]), id(distances[1]), int(status))
+        memo = self._memo
+        if memo is not None and memo[0] == key and memo[1] is tools:
+            return memo[2]
+        uncalibrated = uncalibrated_arms(Status(int(status)))
+        a, b, r, groups, pairs, colours = [], [], [], [], [], []
+        first = 0
+        for arm, caps, dist in zip(("psm1", "psm2"), tools, distances):
+            if caps is None or len(caps) == 0 or uncalibrated[arm]:
+                continue
+            a.append(caps.a), b.append(caps.b), r.append(caps.radius)
+            jaws = [first + i for i, part in enumerate(caps.parts) if part == "jaw"]
+            swept = len(jaws) > 2
+            shown = dist is not None and gauge_shown(dist.distance_m, status, arm)
+            near = first + self.nearest_part(caps, dist.point_on_instrument_ecm) if shown else -1
+            colour = distance_colour(float(dist.distance_m), self.cfg) if shown else None
+            for members in [[first + i] for i in range(len(caps)) if not (swept and first + i in jaws)] + (
+                    [jaws] if swept else []):
+                if near in members:
+                    groups.append((members, colour, 2 * self._thin, cv2.LINE_AA))
+                else:
+                    groups.append((members, SWEPT_BGR if len(members) > 1 else None, self._thin, cv2.LINE_8))
+            if shown and dist.point_on_vessel_ecm is not None and near >= first:
+                pairs += [dist.point_on_instrument_ecm, dist.point_on_vessel_ecm]
+                colours.append(colour)
+            first += len(caps)
+        plan = None
+        if first:
+            pts = np.concatenate([np.concatenate(a), np.concatenate(b)] + ([np.stack(pairs)] if pairs else []))
+            plan = (first, pts, np.concatenate(r), groups, colours)
+        self._memo = (key, tools, plan)
+        return plan
+
     def draw(self, image: np.ndarray, eye: str, tools: Sequence[Any], distances: Sequence[InstrumentDistance],
              status: Status | int = Status.OK) -> None:
         """Draw ``tools`` = (PSM1's capsules or None, PSM2's or None) into ``image`` (BGR, the ``eye`` view),
         marking the nearest part of each from ``distances`` = (PSM1, PSM2)."""
-        status = Status(int(status))
-        uncalibrated = uncalibrated_arms(status)
-        arms = [(arm, caps, dist) for arm, caps, dist in zip(("psm1", "psm2"), tools, distances)
-                if caps is not None and len(caps) and not uncalibrated[arm]]
-        if not arms:
+        plan = self._plan(tools, distances, int(status))
+        if plan is None:
             return
+        k, pts, radius, groups, colours = plan
         h, w = image.shape[:2]
         kept = [(y0, x0, image[y0:y0 + rh, x0:x0 + rw].copy()) for x0, y0, rw, rh in self.keep_out
                 if 0 <= x0 < w and 0 <= y0 < h]
-        # Both arms' capsules in one projection (the cost is numpy's per-call overhead, not the arithmetic).
-        polys = self._outlines(np.concatenate([c.a for _, c, _ in arms]), np.concatenate([c.b for _, c, _ in arms]),
-                               np.concatenate([c.radius for _, c, _ in arms]), eye)
+        # One projection per eye for everything (the cost is numpy's per-call overhead, not the arithmetic).
+        uv, z = self.project(pts, eye)
+        f = 0.5 * (self.K[0, 0] + self.K[1, 1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rpx = f * np.concatenate([radius, radius]) / z[:2 * k]
+        circles = (uv[:2 * k, None, :] + rpx[:, None, None] * _CIRCLE[None]).astype(np.float32)  # (2K, 16, 2)
+        ok = np.isfinite(circles.reshape(2, k, -1)).all(axis=(0, 2)).tolist()
+        both = np.concatenate([circles[:k], circles[k:]], axis=1)                   # (K, 32, 2)
         shift = 4
         scale = float(1 << shift)
         plain: list[np.ndarray] = []
-        first = 0
-        for arm, caps, dist in arms:
-            own = polys[first:first + len(caps)]
-            first += len(caps)
-            jaws = [i for i, part in enumerate(caps.parts) if part == "jaw"]
-            swept = len(jaws) > 2
-            shown = dist is not None and gauge_shown(dist.distance_m, status, arm)
-            near = self.nearest_part(caps, dist.point_on_instrument_ecm) if shown else -1
-            groups = [[i] for i in range(len(caps)) if not (swept and i in jaws)] + ([jaws] if swept else [])
-            for members in groups:
-                pts = [own[i] for i in members if own[i] is not None]
-                if not pts:
-                    continue
-                hull = pts[0] if len(pts) == 1 else cv2.convexHull(np.concatenate(pts)).reshape(-1, 2)
-                poly = np.round(hull * scale).astype(np.int32)
-                if near in members:
-                    cv2.polylines(image, [poly], True, distance_colour(float(dist.distance_m), self.cfg),
-                                  2 * self._thin, cv2.LINE_AA, shift)
-                elif len(members) > 1:
-                    cv2.polylines(image, [poly], True, SWEPT_BGR, self._thin, cv2.LINE_8, shift)
-                else:
-                    plain.append(poly)
-            if near >= 0:
-                self._closest_pair(image, eye, dist, shift)
+        for members, colour, thick, line in groups:
+            good = [m for m in members if ok[m]]
+            if not good:
+                continue
+            hull = cv2.convexHull(both[good].reshape(-1, 2)).reshape(-1, 2)
+            poly = np.round(hull * scale).astype(np.int32)
+            if colour is None:
+                plain.append(poly)
+            else:
+                cv2.polylines(image, [poly], True, colour, thick, line, shift)
         if plain:  # one call for every plain outline; 8-connected: anti-aliasing cost 4x as much for 1 px lines
             cv2.polylines(image, plain, True, TOOL_BGR, self._thin, cv2.LINE_8, shift)
+        pair_uv = uv[2 * k:]
+        for j, colour in enumerate(colours):  # closest instrument point (dot) -> closest vessel point (white)
+            p = pair_uv[2 * j:2 * j + 2]
+            if not np.isfinite(p).all():
+                continue
+            q = np.round(p * scale).astype(np.int32).tolist()
+            cv2.line(image, q[0], q[1], colour, self._thin, cv2.LINE_AA, shift)
+            cv2.circle(image, q[0], (3 * self._thin) << shift, colour, -1, cv2.LINE_AA, shift)
+            cv2.circle(image, q[1], (2 * self._thin) << shift, (255, 255, 255), -1, cv2.LINE_AA, shift)
         for y0, x0, roi in kept:
             image[y0:y0 + roi.shape[0], x0:x0 + roi.shape[1]] = roi
-
-    def _closest_pair(self, image: np.ndarray, eye: str, dist: InstrumentDistance, shift: int) -> None:
-        if dist.point_on_vessel_ecm is None:
-            return
-        uv, _ = self.project(np.stack([dist.point_on_instrument_ecm, dist.point_on_vessel_ecm]), eye)
-        if not np.all(np.isfinite(uv)):
-            return
-        colour = distance_colour(float(dist.distance_m), self.cfg)
-        p = np.round(uv * (1 << shift)).astype(np.int32)
-        cv2.line(image, tuple(p[0]), tuple(p[1]), colour, self._thin, cv2.LINE_AA, shift)
-        cv2.circle(image, tuple(p[0]), 3 * self._thin << shift, colour, -1, cv2.LINE_AA, shift)
-        cv2.circle(image, tuple(p[1]), 2 * self._thin << shift, (255, 255, 255), -1, cv2.LINE_AA, shift)
