@@ -55,7 +55,7 @@ class OverlayConfig(BaseModel):
     """Gauge panel width as a fraction of the image width."""
     tools: bool = True
     """Draw each arm's instrument model (shaft, wrist, jaws) as thin outlines, its nearest part marked
-    (pipeline/rendering/tool_overlay.py; measured well under 1 ms a frame, docs/instruments.md)."""
+    (pipeline/rendering/tool_overlay.py; about 1 ms a frame for both eyes, docs/instruments.md)."""
 
 
 def project_points(points_ecm: np.ndarray, T_rect_ecm: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
