@@ -18,9 +18,9 @@ One session (``export_session``):
 
 The study (``export_study``): a ZIP with ``manifest.json`` and one file per table in the chosen format:
 ``subjects``, ``sessions`` (config snapshot as JSON text in CSV/Parquet), ``samples``, ``events``,
-``sus_answers``, ``metrics`` (every stopped session's five metrics and its force summary, SI units, with the NO DATA counts and
-timeline segments) and ``quarantine`` (rows the database refused, with their errors). ``load_study_export``
-reads such a ZIP back into pandas DataFrames.
+``sus_answers``, ``metrics`` (every stopped session's five metrics and its force summary, SI units, with the
+NO DATA counts and timeline segments) and ``quarantine`` (rows the database refused, with their errors).
+``load_study_export`` reads such a ZIP back into pandas DataFrames.
 """
 
 from __future__ import annotations

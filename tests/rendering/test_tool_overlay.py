@@ -138,7 +138,8 @@ def test_nothing_drawn_on_stale_frames_without_kinematics_or_calibration(scene):
     uncal = renderer(left, right, **kwargs, status=Status.HAND_EYE_UNCALIBRATED, tools=caps)
     uncal_plain = renderer(left, right, **kwargs, status=Status.HAND_EYE_UNCALIBRATED)
     assert all(np.array_equal(a, b) for a, b in zip(uncal, uncal_plain))
-    off = OverlayRenderer(renderer.rect, src.calibration.T_lcam_ecm, None, cfg.overlay.model_copy(update={"tools": False}))
+    off = OverlayRenderer(renderer.rect, src.calibration.T_lcam_ecm, None,
+                          cfg.overlay.model_copy(update={"tools": False}))
     assert all(np.array_equal(a, b) for a, b in zip(off(left, right, **kwargs, tools=caps), plain))
 
 

@@ -133,14 +133,16 @@ def test_force_summary_hand_computed():
 
 
 def _stored_session(store, subject, modality, forces1, *, dt=1 / 30, watchdog_s=0.15):
-    sid = store.create_session(subject, modality, 1, source="sim", config_snapshot={"haptics": {"watchdog_s": watchdog_s}})
+    sid = store.create_session(subject, modality, 1, source="sim",
+                               config_snapshot={"haptics": {"watchdog_s": watchdog_s}})
     rows = []
     for k, f in enumerate(forces1):
         active = f > 0
         rows.append(sample_row(sid, k, k * dt, psm1_distance_m=0.004 if active else 0.02, psm2_distance_m=0.03,
                                psm1_tip=(0.0, 0.0, 0.1 + 0.001 * k), psm2_tip=(0.01, 0.0, 0.1),
                                psm1_force=(0.0, -f, 0.0), psm1_force_state="active" if active else "outside",
-                               psm2_force=(0.0, 0.0, 0.0), psm2_force_state="outside" if modality != "ar" else "disabled"))
+                               psm2_force=(0.0, 0.0, 0.0),
+                               psm2_force_state="outside" if modality != "ar" else "disabled"))
     store.add_samples(rows)
     store.end_session(sid, t_s=(len(forces1) - 1) * dt)
     return sid
