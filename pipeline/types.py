@@ -279,6 +279,10 @@ class FrameResult:
     perception_age_s: float = 0.0
     """This frame's capture time minus that frame's, s: the age of the registration and vessel cloud in use (0 for
     ``finish``; NaN when nothing was perceived yet). Over ``[overlay] stale_after_s``: ``REGISTRATION_STALE``."""
+    fixture: tuple | None = None
+    """(PSM1's master, PSM2's master) ``pipeline.distance.fixture.CommandedForce``: the wrench the console
+    commanded for this frame (server/haptics.py, set before the frame is published); None where no force
+    output was consulted (headless runs, offline tools)."""
 
     def __post_init__(self) -> None:
         self.stamp_ns = stamp_ns_of(self.stamp_s) if self.stamp_ns is None else int(self.stamp_ns)
