@@ -69,7 +69,7 @@ class ContactConfig(BaseModel):
     """Warning on when the filtered distance is under this (the paper's 0.5 cm contact threshold), m."""
     release_margin_m: float = Field(0.002, ge=0)
     """Warning off only once the distance is at least danger_m + this, m (hysteresis)."""
-    t_warn_s: float = Field(0.5, ge=0)
+    t_warn_s: float = Field(0.4, ge=0)
     """Warning on when the time to contact is under this, s (0 = distance rule only)."""
     t_release_s: float = Field(0.75, ge=0)
     """Warning off only once the time to contact is None or at least this, s (>= t_warn_s)."""
@@ -90,11 +90,23 @@ class ContactConfig(BaseModel):
     jerk_sigma_mps3: float = Field(3.0, gt=0)
     """"acceleration" model: process noise, white jerk of the distance, m/s^3 (how fast the instrument can
     change its acceleration: a minimum-jerk reach of 12 mm in 0.8 s peaks at 1.4 m/s^3)."""
-    warn_zone_m: float = Field(0.010, gt=0)
+    ttc_confirm_frames: int = Field(2, ge=1)
+    """The TTC rule warns only once its condition (TTC under t_warn_s inside the warn zone) has held on this
+    many consecutive frames (1 = on the first): one noisy closing-speed estimate is not a prediction."""
+    warn_zone_m: float = Field(0.011, gt=0)
     """The TTC rule warns only while the filtered distance is under this, m (beyond it, distance only: a fast
     move far from the vessel is not yet a coming contact; the prediction's error grows with the distance)."""
-    distance_sigma_m: float = Field(0.0008, gt=0)
-    """Kalman measurement noise of the distance (registration jitter), m."""
+    distance_sigma_m: float = Field(0.0003, gt=0)
+    """Kalman measurement noise of the distance (registration jitter), m: the value until ``noise_window``
+    samples are in (and always, with ``adaptive_noise`` off). Measured on the simulator's pipeline: 0.2 mm
+    frame to frame, 0.3 mm about the truth (docs/contact.md)."""
+    adaptive_noise: bool = True
+    """Estimate the measurement noise from the distance itself: the robust spread (MAD) of each sample's
+    residual from the line through its neighbours, over the last ``noise_window`` samples."""
+    noise_window: int = Field(30, ge=5)
+    """Samples in the noise estimate (30 = 1 s at 30 Hz)."""
+    min_distance_sigma_m: float = Field(0.0001, gt=0)
+    """Floor of the estimated measurement noise, m (a perfectly smooth distance is not infinitely precise)."""
     use_kinematics: bool = True
     """Also update the filter with the closest point's kinematic velocity along the closest-point direction."""
     kinematic_sigma_m: float = Field(0.0002, gt=0)
@@ -201,6 +213,48 @@ class DistanceKalman:
     def accel_sigma(self) -> float:
         return math.sqrt(max(float(self.P[2, 2]), 0.0)) if self.order == 3 and self.n >= 2 else 0.0
 
+    def sigma(self, i: int) -> float:
+        """Standard deviation of state component ``i`` (0: d m, 1: dd/dt m/s, 2: d2d/dt2 m/s^2)."""
+        return math.sqrt(max(float(self.P[i, i]), 0.0))
+
+
+class NoiseEstimate:
+    """The distance's measurement noise, estimated from the distance itself, m.
+
+    Each sample's residual from the straight line through its two neighbours (their stamps may be irregular) is
+    ``e_i - (w e_{i-1} + (1 - w) e_{i+1})`` plus a motion term ``~ a dt^2 / 2`` (0.04 mm at 80 mm/s^2 and
+    30 Hz: negligible next to the jitter); for white noise of sigma it has variance
+    ``sigma^2 (1 + w^2 + (1 - w)^2)``. The estimate is the median absolute normalised residual x 1.4826 (MAD:
+    a registration jump or a few outliers do not inflate it) over the last ``window`` residuals, floored at
+    ``floor``; ``prior`` until 5 residuals are in. Residuals survive a restart of the filter (the noise is the
+    measurement's, not the motion's); the samples they are made from do not (no residual across a gap).
+    """
+
+    def __init__(self, *, window: int, prior: float, floor: float) -> None:
+        from collections import deque
+
+        self.prior, self.floor = float(prior), float(floor)
+        self._res: deque[float] = deque(maxlen=int(window))
+        self._last: deque[tuple[float, float]] = deque(maxlen=3)
+
+    def restart(self) -> None:
+        self._last.clear()
+
+    def add(self, t: float, d: float) -> None:
+        self._last.append((float(t), float(d)))
+        if len(self._last) == 3:
+            (t0, d0), (t1, d1), (t2, d2) = self._last
+            span = t2 - t0
+            if span > 0 and t0 < t1 < t2:
+                w = (t2 - t1) / span
+                self._res.append((d1 - (w * d0 + (1 - w) * d2)) / math.sqrt(1 + w * w + (1 - w) ** 2))
+
+    @property
+    def sigma(self) -> float:
+        if len(self._res) < 5:
+            return self.prior
+        return max(self.floor, 1.4826 * float(np.median(np.abs(self._res))))
+
 
 def time_to_reach(d: float, rate: float, accel: float, level: float) -> float | None:
     """First time tau >= 0 at which d + rate tau + accel tau^2 / 2 reaches ``level`` (m, m/s, m/s^2 -> s);
@@ -229,17 +283,23 @@ class ContactPredictor:
         self.kf = DistanceKalman(accel_sigma_mps2=cfg.accel_sigma_mps2, distance_sigma_m=cfg.distance_sigma_m,
                                  order=3 if cfg.motion_model == "acceleration" else 2,
                                  jerk_sigma_mps3=cfg.jerk_sigma_mps3)
+        self.noise = NoiseEstimate(window=cfg.noise_window, prior=cfg.distance_sigma_m,
+                                   floor=cfg.min_distance_sigma_m)
         self._t: float | None = None
         """Stamp of the last fresh distance, s."""
         self._kin: tuple[float, np.ndarray, np.ndarray] | None = None
         """(stamp, tip, rcm) of the last known kinematics."""
         self._on_since: float | None = None
+        self._ttc_run = 0
+        """Consecutive frames on which the TTC rule's condition has held."""
 
     def reset(self) -> None:
         self.kf.reset()
+        self.noise.restart()
         self._t = None
         self._kin = None
         self._on_since = None
+        self._ttc_run = 0
 
     def update(
         self,
@@ -263,14 +323,19 @@ class ContactPredictor:
         known = bool(np.isfinite(distance_m)) and fresh
         if not known:
             self._on_since = None
+            self._ttc_run = 0
             self._kin = None
             return ContactState(level="no_data", reason="stale" if not fresh else "unknown")
         t = float(stamp_s)
         dt = 0.0 if self._t is None else t - self._t
         if self._t is None or dt < 0.0 or dt > cfg.max_gap_s:
             self.kf.reset()  # first sample, a long gap or time going backwards: start again
+            self.noise.restart()
             self._kin = None
             dt = 0.0
+        if cfg.adaptive_noise:
+            self.noise.add(t, float(distance_m))
+            self.kf.r = self.noise.sigma ** 2
         self.kf.predict(dt)
         self.kf.update_distance(float(distance_m), t)
         self._t = t
@@ -285,7 +350,9 @@ class ContactPredictor:
             ttc = time_to_reach(d_f, rate, self.kf.accel, 0.0)  # None: predicted to stop short of the vessel
 
         by_distance = d_f < cfg.danger_m
-        by_ttc = ttc is not None and ttc < cfg.t_warn_s and d_f < cfg.warn_zone_m
+        predicted = ttc is not None and ttc < cfg.t_warn_s and d_f < cfg.warn_zone_m
+        self._ttc_run = self._ttc_run + 1 if predicted else 0
+        by_ttc = self._ttc_run >= cfg.ttc_confirm_frames
         if by_distance or by_ttc:
             if self._on_since is None:
                 self._on_since = t

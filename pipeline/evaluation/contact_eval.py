@@ -13,7 +13,10 @@ False alarms are counted over both instruments and divided by the run's duration
 Rules compared on the same measured distances (what the pipeline computed, not the truth):
 - ``distance only``: the gauge's red rule, measured distance < danger_m, frame by frame;
 - ``distance + hysteresis``: ``ContactPredictor`` with the TTC rule off (t_warn_s = t_release_s = 0);
-- ``TTC + distance``: ``ContactPredictor`` as configured (what SafeAR shows).
+- ``TTC + distance``: ``ContactPredictor`` as configured (what SafeAR shows);
+- ``TTC, previous rule`` (only with ``previous=``): the TTC rule as it was before its false alarms were
+  measured and tuned (``PREVIOUS_RULE``: fixed 0.8 mm noise, 1 cm zone, 0.5 s horizon, no confirmation), on
+  the same samples, so that a before/after table comes from one run.
 """
 
 from __future__ import annotations
@@ -26,6 +29,11 @@ import numpy as np
 
 from pipeline.distance.contact import ContactConfig, ContactMonitor
 from pipeline.types import InstrumentDistance
+
+
+PREVIOUS_RULE = {"distance_sigma_m": 0.0008, "adaptive_noise": False, "warn_zone_m": 0.010, "t_warn_s": 0.5,
+                 "t_release_s": 0.75, "ttc_confirm_frames": 1}
+"""``[contact]`` changes that give the TTC rule before its tuning (docs/contact.md, "False alarms")."""
 
 
 @dataclass
@@ -154,8 +162,10 @@ class ContactSample:
     true_psm2_m: float
 
 
-def evaluate_rules(samples: Iterable[ContactSample], cfg: ContactConfig, **score_kw) -> list[RuleScore]:
-    """The three rules (module docstring) on one run's samples, pooled over both instruments."""
+def evaluate_rules(samples: Iterable[ContactSample], cfg: ContactConfig, *, previous: bool = False,
+                   **score_kw) -> list[RuleScore]:
+    """The three rules (module docstring), and the previous TTC rule with ``previous``, on one run's samples,
+    pooled over both instruments."""
     samples = list(samples)
     if len(samples) < 2:
         raise ValueError("need at least two frames to evaluate warnings")
@@ -164,8 +174,11 @@ def evaluate_rules(samples: Iterable[ContactSample], cfg: ContactConfig, **score
     measured = {k: np.array([getattr(s, k).distance_m if s.fresh else math.nan for s in samples]) for k in truth}
     rules: dict[str, dict[str, np.ndarray]] = {
         "distance only": {k: np.nan_to_num(measured[k], nan=np.inf) < cfg.danger_m for k in truth}}
-    for name, c in (("distance + hysteresis", cfg.model_copy(update={"t_warn_s": 0.0, "t_release_s": 0.0})),
-                    ("TTC + distance", cfg)):
+    variants = [("distance + hysteresis", cfg.model_copy(update={"t_warn_s": 0.0, "t_release_s": 0.0})),
+                ("TTC + distance", cfg)]
+    if previous:
+        variants.append(("TTC, previous rule", cfg.model_copy(update=PREVIOUS_RULE)))
+    for name, c in variants:
         mon = ContactMonitor(c)
         states = [mon(s.stamp_s, s.psm1, s.psm2, fresh=s.fresh) for s in samples]
         rules[name] = {"psm1": np.array([a.warning for a, _ in states]),

@@ -32,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--on-truth", action="store_true",
                    help="score the rules on the TRUE distances (no rendering or perception): the rules' own "
                         "behaviour, apart from measurement error (default: off, the pipeline's distances)")
+    p.add_argument("--previous", action="store_true",
+                   help="also score the TTC rule as it was before its false-alarm tuning, on the same frames "
+                        "(docs/contact.md; default: off)")
     p.add_argument("--json", action="store_true", help="print the tables as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_contact_eval)
@@ -61,9 +64,11 @@ def cmd_contact_eval(args: argparse.Namespace) -> int:
     thr = cfg.study.collision_threshold_m
     tables = {
         f"true contacts: < {thr * 100:.1f} cm for >= {min_s:g} s (N_c rule)":
-            evaluate_rules(samples, cfg.contact, threshold_m=thr, min_duration_s=min_s),
+            evaluate_rules(samples, cfg.contact, previous=args.previous, threshold_m=thr,
+                           min_duration_s=min_s),
         f"touches: < {thr * 100:.1f} cm, any duration":
-            evaluate_rules(samples, cfg.contact, threshold_m=thr, min_duration_s=0.0),
+            evaluate_rules(samples, cfg.contact, previous=args.previous, threshold_m=thr,
+                           min_duration_s=0.0),
     }
     what = f"bag {args.bag}" if args.bag else f"scenario {cfg.sim.scenario}"
     if args.on_truth and not args.bag:

@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from pipeline.distance.contact import ContactConfig, ContactMonitor, ContactPredictor, predict_trace
+from pipeline.distance.contact import (
+    ContactConfig, ContactMonitor, ContactPredictor, DistanceKalman, NoiseEstimate, predict_trace,
+)
+from pipeline.evaluation.contact_eval import PREVIOUS_RULE
 from pipeline.types import InstrumentDistance
 
 CFG = ContactConfig()
@@ -42,12 +45,14 @@ class TestConstantVelocity:
         first = next(i for i, s in enumerate(states) if s.warning)
         assert states[first].reason == "ttc"
         assert 1.5 - t[first] == pytest.approx(CFG.t_warn_s, abs=1 / fps)
-        # with the default warn zone (1 cm) it comes on at the zone's edge: 0.25 s before contact at 4 cm/s
-        # (changed with the zone, docs/contact.md: far from the vessel a fast move is not yet a warning)
+        # with the default warn zone (1.1 cm) it comes on at the zone's edge, confirmed on the next frame
+        # (ttc_confirm_frames = 2): 0.275 s - 1 frame before contact at 4 cm/s (changed with the zone,
+        # docs/contact.md: far from the vessel a fast move is not yet a warning)
+        assert CFG.ttc_confirm_frames == 2
         states = predict_trace(t, d, CFG)
         first = next(i for i, s in enumerate(states) if s.warning)
-        assert states[first].reason == "ttc" and d[first] < CFG.warn_zone_m <= d[first - 1]
-        assert 1.5 - t[first] == pytest.approx(CFG.warn_zone_m / speed, abs=1 / fps)
+        assert states[first].reason == "ttc" and d[first - 1] < CFG.warn_zone_m <= d[first - 2]
+        assert 1.5 - t[first] == pytest.approx(CFG.warn_zone_m / speed - 1 / fps, abs=1 / fps)
         # the distance-only rule (d < 5 mm) would come on only 0.125 s before contact
         assert 1.5 - t[np.flatnonzero(d < CFG.danger_m)[0]] < 0.13
 
@@ -83,7 +88,10 @@ class TestNoise:
         switches = int(np.abs(np.diff(warn.astype(int))).sum())
         raw_switches = int(np.abs(np.diff((d < CFG.danger_m).astype(int))).sum())
         assert raw_switches > 40  # the frame-by-frame rule flickers
-        assert switches <= 2, switches  # on / off at most once in 30 s
+        # At most two warnings in 30 s, both from the distance rule (a 1.7-sigma hover dips under 5 mm). Was at
+        # most one with the fixed 0.8 mm measurement noise; the filter now follows the noise it measures
+        # (adaptive_noise), smooths less, and one more dip reaches 5 mm (docs/contact.md, "False alarms").
+        assert switches <= 4, switches
         # (a dip under 5 mm holds the warning until 7 mm: conservative, but one warning, not a flicker)
         assert warn.mean() < 0.2
 
@@ -183,8 +191,8 @@ class TestWarnZone:
     def test_fast_move_that_stops_at_12_mm_does_not_warn(self):
         t, d = _min_jerk_stop(0.040, 0.012, 1.0)  # peak 52 mm/s, stops 12 mm from the vessel
         assert not any(s.warning for s in predict_trace(t, d, CFG))
-        old = predict_trace(t, d, CFG.model_copy(update={"warn_zone_m": 1.0}))
-        assert any(s.warning and s.reason == "ttc" for s in old)  # the old rule: a false alarm
+        old = predict_trace(t, d, CFG.model_copy(update={**PREVIOUS_RULE, "warn_zone_m": 1.0}))
+        assert any(s.warning and s.reason == "ttc" for s in old)  # the rule before the zone: a false alarm
 
     def test_steady_approach_into_contact_warns_150_ms_ahead(self):
         fps, speed = 30.0, 0.02
@@ -194,8 +202,12 @@ class TestWarnZone:
         states = predict_trace(t, d, CFG)
         first = next(i for i, s in enumerate(states) if s.warning)
         assert states[first].reason == "ttc"
-        assert onset - t[first] >= 0.15  # entering the zone at 1 cm: 250 ms before the 5 mm onset
+        # TTC under 0.4 s from 8 mm (150 ms before the 5 mm onset), confirmed one frame later: 133 ms ahead
+        assert onset - t[first] >= 0.12
         assert all(s.warning for s in states[first:])
+        # the previous rule (0.5 s horizon, 1 cm zone, no confirmation) entered the zone 250 ms ahead
+        prev = predict_trace(t, d, CFG.model_copy(update=PREVIOUS_RULE))
+        assert onset - t[next(i for i, s in enumerate(prev) if s.warning)] >= 0.15
 
 
 class TestAccelerationModel:
@@ -213,11 +225,15 @@ class TestAccelerationModel:
         # on a precise distance (measurement noise 0.3 mm) the braking is seen in time: no warning ...
         acc = self.ACC.model_copy(update={"distance_sigma_m": 0.0003})
         assert not any(s.warning for s in predict_trace(t, d, acc))
-        # ... where the constant-velocity TTC warns, with or without the zone (the stop is inside it)
-        assert any(s.warning for s in predict_trace(t, d, CFG.model_copy(update={"warn_zone_m": 1.0})))
-        assert any(s.warning for s in predict_trace(t, d, CFG))
-        # with the default 0.8 mm the acceleration lags and it warns too (docs/contact.md: not the default)
-        assert any(s.warning for s in predict_trace(t, d, self.ACC))
+        # ... where the previous constant-velocity TTC rule warns, with or without the zone (the stop is
+        # inside it); today's (0.4 s horizon, confirmed on two frames) does not on this noise-free trace
+        prev = CFG.model_copy(update=PREVIOUS_RULE)
+        assert any(s.warning for s in predict_trace(t, d, prev.model_copy(update={"warn_zone_m": 1.0})))
+        assert any(s.warning for s in predict_trace(t, d, prev))
+        assert not any(s.warning for s in predict_trace(t, d, CFG))
+        # with a fixed 0.8 mm the acceleration lags and it warns too (docs/contact.md: not the default)
+        slow = self.ACC.model_copy(update={"distance_sigma_m": 0.0008, "adaptive_noise": False})
+        assert any(s.warning for s in predict_trace(t, d, slow))
 
     def test_time_to_reach(self):
         from pipeline.distance.contact import time_to_reach
@@ -226,3 +242,75 @@ class TestAccelerationModel:
         assert time_to_reach(0.01, -0.02, -0.04, 0.0) == pytest.approx((-0.02 + np.sqrt(0.0004 + 0.0008)) / 0.04)
         assert time_to_reach(0.003, -0.01, 0.0, 0.005) == 0.0
         assert time_to_reach(0.01, 0.01, 0.0, 0.0) is None
+
+
+class TestFalseAlarmTuning:
+    """The measured noise, the two-frame confirmation and the 0.4 s horizon (docs/contact.md, "False alarms")."""
+
+    def test_kalman_step_by_hand(self):
+        # r = (1 mm)^2, negligible process noise; samples 10 mm at 0 s, 9 mm at 0.1 s -> two-point start:
+        # x = [9 mm, -10 mm/s], P = [[r, r/dt], [r/dt, 2 r/dt^2]] = [[1e-6, 1e-5], [1e-5, 2e-4]].
+        kf = DistanceKalman(accel_sigma_mps2=1e-9, distance_sigma_m=0.001)
+        kf.update_distance(0.010, 0.0)
+        kf.predict(0.1)
+        kf.update_distance(0.009, 0.1)
+        assert kf.x == pytest.approx([0.009, -0.01])
+        # predict 0.1 s: x = [8 mm, -10 mm/s]; P00 = 1e-6 + 2 (0.1) 1e-5 + 0.01 (2e-4) = 5e-6, P01 = 3e-5.
+        # measure 8.6 mm: S = 5e-6 + 1e-6, K = [5/6, 5 /s], innovation 0.6 mm
+        kf.predict(0.1)
+        assert kf.P[0, 0] == pytest.approx(5e-6) and kf.P[0, 1] == pytest.approx(3e-5)
+        kf.update_distance(0.0086, 0.2)
+        assert kf.x[0] == pytest.approx(0.008 + 5 / 6 * 0.0006)  # 8.5 mm
+        assert kf.x[1] == pytest.approx(-0.01 + 5 * 0.0006)  # -7 mm/s
+        assert kf.P[0, 0] == pytest.approx(5e-6 * 1e-6 / 6e-6)  # (1 - K0) P00
+
+    def test_noise_estimate_residual_by_hand(self):
+        est = NoiseEstimate(window=30, prior=0.0005, floor=1e-6)
+        for t, d in ((0.0, 0.0), (1.0, 1.0), (3.0, 0.0)):
+            est.add(t, d)
+        # the middle sample against the line through its neighbours (w = 2/3): 1 - 0 = 1, over
+        # sqrt(1 + 4/9 + 1/9) = sqrt(14/9)
+        assert list(est._res) == [pytest.approx(1 / np.sqrt(14 / 9))]
+        assert est.sigma == 0.0005  # the prior until 5 residuals are in
+
+    def test_noise_estimate_recovers_the_jitter_of_a_moving_distance(self):
+        rng = np.random.default_rng(7)
+        t = _irregular_stamps(300)
+        d = 0.03 - 0.02 * t + 0.003 * np.sin(2 * np.pi * 0.5 * t) + rng.normal(0, 0.0003, t.size)
+        est = NoiseEstimate(window=300, prior=0.001, floor=1e-6)
+        for ti, di in zip(t, d):
+            est.add(ti, di)
+        assert est.sigma == pytest.approx(0.0003, rel=0.12)
+
+    def test_hover_inside_the_warn_zone_raises_no_alarm(self):
+        """8 mm from the vessel (inside the 1.1 cm zone, above the 7 mm release) with 0.25 mm of jitter and
+        0.3 mm / 1.3 Hz tremor for 60 s: no warning, of either rule."""
+        rng = np.random.default_rng(11)
+        t = np.arange(0, 60, 1 / 30)
+        d = 0.008 + 0.0003 * np.sin(2 * np.pi * 1.3 * t) + rng.normal(0, 0.00025, t.size)
+        assert not any(s.warning for s in predict_trace(t, d, CFG))
+
+    @pytest.mark.parametrize("seed", range(5))
+    def test_noisy_fast_approach_warns_100_ms_ahead(self, seed):
+        """Straight at the vessel at 28 mm/s (the dwell scenario's peak) with 0.25 mm of jitter: warned at
+        least 100 ms before the true distance goes under 5 mm, and on from then on."""
+        rng = np.random.default_rng(seed)
+        fps, speed = 30.0, 0.028
+        t = np.arange(0, 1.0, 1 / fps)
+        truth = 0.025 - speed * t
+        states = predict_trace(t, truth + rng.normal(0, 0.00025, t.size), CFG)
+        onset = t[np.flatnonzero(truth < CFG.danger_m)[0]]
+        first = next(i for i, s in enumerate(states) if s.warning)
+        assert onset - t[first] >= 0.1
+        assert all(s.warning for s in states[first:])
+
+    def test_one_frame_of_short_ttc_is_not_a_warning(self):
+        def spiked(confirm: int):
+            p = ContactPredictor(CFG.model_copy(update={"use_kinematics": False, "ttc_confirm_frames": confirm}))
+            for k in range(20):
+                p.update(k / 30, 0.009)
+            p.kf.x[1] = -0.1  # a spike of the closing speed at 9 mm, inside the zone
+            return p.update(20 / 30, 0.009)
+        s = spiked(2)
+        assert s.ttc_s is not None and s.ttc_s < CFG.t_warn_s and not s.warning  # one frame: not yet
+        assert spiked(1).warning and spiked(1).reason == "ttc"
