@@ -28,11 +28,22 @@ faster than ``min_closing_mps`` and than ``ttc_sigma_gate`` standard deviations 
 (None otherwise: moving away or hovering has no time to contact, and a closing speed within the filter's own
 noise is not evidence of an approach - without that gate a noisy hover near the vessel raises TTC warnings).
 
-Warn zone. The TTC rule warns only while the filtered distance is under ``warn_zone_m`` (1 cm): a constant-velocity
-TTC cannot tell a fast move that will brake short of the vessel from one that will not, and far from the vessel
-every fast move would be a warning (docs/contact.md: 22 false alarms a minute on the dwell script without it).
-``motion_model = "acceleration"`` (optional, not the default: it flickers on a noisy hover) filters
-``[d, dd/dt, d2d/dt2]`` and takes the TTC from the quadratic (``time_to_reach``), None when braking to a stop.
+Measurement noise. The filter's distance noise is estimated from the distance itself (``NoiseEstimate``: the
+MAD of each sample's residual from the line through its neighbours, over the last ``noise_window`` samples;
+``adaptive_noise``), ``distance_sigma_m`` until it has 5 residuals. A fixed noise that is too large (it was
+0.8 mm; the simulator's pipeline measures 0.2 mm) makes the closing speed lag a braking instrument by several
+frames; one too small makes the TTC jumpy on noisier (real) data. The TTC gate (``ttc_sigma_gate``) follows.
+
+Warn zone, horizon, confirmation. The TTC rule warns only while the filtered distance is under ``warn_zone_m``
+(1.1 cm), when the TTC is under ``t_warn_s`` (0.4 s), and only once that has held on ``ttc_confirm_frames``
+(2) consecutive frames. A constant-velocity TTC cannot tell a fast move that will brake short of the vessel
+from one that will not (mid-move both have the same rate and no deceleration yet); what is left to tell them
+apart is how close the instrument already is, how soon it would arrive, and whether the prediction survives
+the next frame (a near miss starts braking at about the moment it enters the zone). docs/contact.md, "False
+alarms": 12 false alarms a minute -> 6 on the dwell scenario's 300 pipeline frames, 8 -> 1 on its true
+distances, lead 167 ms median kept. ``motion_model = "acceleration"`` (optional, not the default: it flickers
+on a noisy hover) filters ``[d, dd/dt, d2d/dt2]`` and takes the TTC from the quadratic (``time_to_reach``),
+None when braking to a stop.
 
 Warning state (``ContactState.level``):
 - ``"no_data"``: the distance is unknown or stale (``known=False`` / ``fresh=False``): never "clear". The

@@ -125,3 +125,49 @@ def test_short_simulated_run_warns_before_a_close_pass(cfg):
     dist = scores["distance only"]
     assert dist.missed == dist.contacts or ttc_lead >= dist.lead_ms[0]
     assert not math.isnan(ttc_lead)
+
+
+def _min_jerk(a: float, b: float, n: int) -> np.ndarray:
+    tau = np.linspace(0.0, 1.0, n)
+    return a + (b - a) * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)
+
+
+def _dwell_episodes() -> tuple[np.ndarray, np.ndarray]:
+    """(t, true d): the dwell scenario's two episode kinds, as distances: a near miss (19.5 -> 7.5 mm in 0.8 s,
+    minimum jerk, 28 mm/s peak, 1.1 s there, back) and a true contact (15 -> 3 mm in 0.8 s, 1.5 s there,
+    back), each from a 0.5 s rest, twice."""
+    parts = []
+    for a, b, dwell in ((0.0195, 0.0075, 1.1), (0.015, 0.003, 1.5)) * 2:
+        parts += [np.full(15, a), _min_jerk(a, b, 24), np.full(int(dwell * FPS), b), _min_jerk(b, a, 24)]
+    d = np.concatenate(parts)
+    return np.arange(d.size) / FPS, d
+
+
+def test_near_misses_warn_half_as_often_and_contacts_keep_their_lead():
+    """Ten seeds of measured = truth + 0.6 mm bias + 0.22 mm jitter (the pipeline's error on the dwell scenario),
+    20 near misses and 20 contacts. Without noise neither TTC rule warns on these near misses (the constant-
+    velocity TTC stays above 0.4 s); with it, the filtered closing speed's error does. Measured: the previous
+    rule warns on all 20, today's on 11 (confirmation on 2 frames), and today's still warns before every
+    contact by >= 133 ms (median 167), where the distance-only rule is a frame ahead at best."""
+    from pipeline.evaluation.contact_eval import PREVIOUS_RULE  # noqa: F401 (the rule --previous scores)
+
+    t, truth = _dwell_episodes()
+    fa = {"TTC + distance": 0, "TTC, previous rule": 0}
+    leads, dist_leads, dist_missed, contacts = [], [], 0, 0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        measured = truth + 0.0006 + rng.normal(0, 0.00022, t.size)
+        scores = {s.rule: s for s in evaluate_rules(_samples(t, truth, measured), ContactConfig(), previous=True)}
+        for k in fa:
+            fa[k] += scores[k].false_alarms
+        new = scores["TTC + distance"]
+        assert new.contacts == 2 and new.missed == 0
+        leads += new.lead_ms
+        dist_missed += scores["distance only"].missed
+        dist_leads += scores["distance only"].lead_ms
+        contacts += new.contacts
+    assert fa["TTC, previous rule"] >= 18, fa
+    assert fa["TTC + distance"] <= 0.6 * fa["TTC, previous rule"], fa
+    assert min(leads) >= 130 and np.median(leads) >= 160
+    # the distance-only rule: late on about half, at most a frame ahead on the rest
+    assert contacts == 20 and dist_missed >= 5 and max(dist_leads) <= 34
