@@ -157,7 +157,9 @@ def test_approach_through_the_contact_filter():
     for d, f in inside:
         assert f.magnitude_n <= CFG.max_force_n
         assert np.allclose(f.force_mtm / f.magnitude_n, [0.0, -1.0, 0.0], atol=1e-9)
-        assert f.closing_mps == pytest.approx(speed, abs=0.006)  # the filter's closing speed
+        # the filter's closing speed (7 mm/s: its measurement noise is now the jitter it measures, 0.3 mm,
+        # not a fixed 0.8 mm, so it smooths less; docs/contact.md "False alarms")
+        assert f.closing_mps == pytest.approx(speed, abs=0.007)
         static = 200.0 * (CFG.threshold_m - d)
         assert f.magnitude_n == pytest.approx(min(static + 5.0 * speed, 2.0), abs=0.12)
 

@@ -171,3 +171,19 @@ def test_near_misses_warn_half_as_often_and_contacts_keep_their_lead():
     assert min(leads) >= 130 and np.median(leads) >= 160
     # the distance-only rule: late on about half, at most a frame ahead on the rest
     assert contacts == 20 and dist_missed >= 5 and max(dist_leads) <= 34
+
+
+def test_cli_previous_scores_both_rules_on_the_same_frames(capsys):
+    """`safear sim contact-eval --on-truth --previous --json`: the previous rule's row comes with the final
+    one, scored on the same frames (the dwell scenario's first 3 s: PSM1's first contact)."""
+    import json
+
+    from server.cli import main
+
+    assert main(["sim", "contact-eval", "--scenario", "dwell", "--on-truth", "--frames", "90", "--start-frame", "0",
+                 "--previous", "--json", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["rule"]: r for r in next(iter(out["tables"].values()))}
+    assert set(rows) == {"distance only", "distance + hysteresis", "TTC + distance", "TTC, previous rule"}
+    for rule in ("TTC + distance", "TTC, previous rule"):
+        assert rows[rule]["contacts"] == 1 and rows[rule]["missed"] == 0 and rows[rule]["lead_ms"][0] >= 130
