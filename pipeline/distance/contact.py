@@ -49,9 +49,10 @@ Warning state (``ContactState.level``):
 - ``"no_data"``: the distance is unknown or stale (``known=False`` / ``fresh=False``): never "clear". The
   filter keeps its state over short gaps but reports nothing from it.
 - ``"warning"``: turns on when the filtered distance is under ``danger_m`` or the TTC is under ``t_warn_s``
-  within the warn zone; turns off only when the distance is at least ``danger_m + release_margin_m`` AND the
-  TTC is None or at least ``t_release_s`` (or the distance is outside the zone) AND the warning has lasted
-  ``min_hold_s`` (hysteresis on both thresholds plus a hold time, so a hover at the threshold does not flicker).
+  within the warn zone on ``ttc_confirm_frames`` consecutive frames; turns off only when the distance is at
+  least ``danger_m + release_margin_m`` AND the TTC is None or at least ``t_release_s`` (or the distance is
+  outside the zone) AND the warning has lasted ``min_hold_s`` (hysteresis on both thresholds plus a hold
+  time, so a hover at the threshold does not flicker).
 - ``"clear"``: known, fresh, and not warning.
 After NO DATA the warning state starts again from the first fresh distance (on if either rule holds).
 
@@ -61,6 +62,7 @@ Pure: arrays and dataclasses in and out, state only inside the monitor objects. 
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from typing import Literal
@@ -108,8 +110,8 @@ class ContactConfig(BaseModel):
     """The TTC rule warns only while the filtered distance is under this, m (beyond it, distance only: a fast
     move far from the vessel is not yet a coming contact; the prediction's error grows with the distance)."""
     distance_sigma_m: float = Field(0.0003, gt=0)
-    """Kalman measurement noise of the distance (registration jitter), m: the value until ``noise_window``
-    samples are in (and always, with ``adaptive_noise`` off). Measured on the simulator's pipeline: 0.2 mm
+    """Kalman measurement noise of the distance (registration jitter), m: the value until the estimate has 5
+    residuals (and always, with ``adaptive_noise`` off). Measured on the simulator's pipeline: 0.2 mm
     frame to frame, 0.3 mm about the truth (docs/contact.md)."""
     adaptive_noise: bool = True
     """Estimate the measurement noise from the distance itself: the robust spread (MAD) of each sample's
@@ -224,10 +226,6 @@ class DistanceKalman:
     def accel_sigma(self) -> float:
         return math.sqrt(max(float(self.P[2, 2]), 0.0)) if self.order == 3 and self.n >= 2 else 0.0
 
-    def sigma(self, i: int) -> float:
-        """Standard deviation of state component ``i`` (0: d m, 1: dd/dt m/s, 2: d2d/dt2 m/s^2)."""
-        return math.sqrt(max(float(self.P[i, i]), 0.0))
-
 
 class NoiseEstimate:
     """The distance's measurement noise, estimated from the distance itself, m.
@@ -242,8 +240,6 @@ class NoiseEstimate:
     """
 
     def __init__(self, *, window: int, prior: float, floor: float) -> None:
-        from collections import deque
-
         self.prior, self.floor = float(prior), float(floor)
         self._res: deque[float] = deque(maxlen=int(window))
         self._last: deque[tuple[float, float]] = deque(maxlen=3)
