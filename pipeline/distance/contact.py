@@ -40,8 +40,8 @@ Warn zone, horizon, confirmation. The TTC rule warns only while the filtered dis
 from one that will not (mid-move both have the same rate and no deceleration yet); what is left to tell them
 apart is how close the instrument already is, how soon it would arrive, and whether the prediction survives
 the next frame (a near miss starts braking at about the moment it enters the zone). docs/contact.md, "False
-alarms": 12 false alarms a minute -> 6 on the dwell scenario's 300 pipeline frames, 8 -> 1 on its true
-distances, lead 167 ms median kept. ``motion_model = "acceleration"`` (optional, not the default: it flickers
+alarms": 12 false alarms a minute -> 6 on the dwell scenario's first 300 pipeline frames (6 -> 2 on 900),
+8 -> 1 on its true distances, median lead 167 -> 167 ms (300 frames), 167 -> 133 ms (900 frames). ``motion_model = "acceleration"`` (optional, not the default: it flickers
 on a noisy hover) filters ``[d, dd/dt, d2d/dt2]`` and takes the TTC from the quadratic (``time_to_reach``),
 None when braking to a stop.
 
