@@ -104,21 +104,58 @@ def rasterize_fragments(
 
     Each triangle is cut into pixel rows; each row's covered span [ceil(x_left), floor(x_right)] comes from
     the row's crossings of the three edges, so only covered pixel centres become fragments. 1/z is affine in
-    screen space, so each fragment's 1/z is exact; the nearest fragment per pixel wins (np.maximum.at).
+    screen space, so each fragment's 1/z is exact; the nearest fragment per pixel wins.
 
     Args:
         uv: (V, 2) px, depth: (V,) m (camera z) of the vertices; faces: (F, 3) int (already culled as wanted).
         size: (width, height) px.
     Returns:
-        pix (M,) int64 flat pixel indices (v * width + u) and face (M,) int32 indices into ``faces``: the
-        nearest triangle covering each covered pixel centre (pixel centres at integer coordinates, edges
-        inclusive; a pixel appears more than once only where equally near triangles tie). Triangles with a
-        vertex nearer than ``near_m`` or with zero screen area are skipped.
+        pix (M,) int64 flat pixel indices (v * width + u), each at most once, and face (M,) int32 indices into
+        ``faces``: the nearest triangle covering each covered pixel centre (pixel centres at integer
+        coordinates, edges inclusive; where equally near triangles tie, the later one in ``faces``). Triangles
+        with a vertex nearer than ``near_m`` or with zero screen area are skipped.
+    """
+    spans = _raster_spans(uv, depth, faces, size, near_m=near_m)
+    if spans is None:
+        return np.empty(0, np.int64), np.empty(0, np.int32)
+    return spans.pix, spans.face
+
+
+class _Spans:
+    """The rasteriser's output, by row span and by fragment (see ``_raster_spans``)."""
+
+    __slots__ = ("pix", "face", "rows", "cols")
+
+    def __init__(self, pix: np.ndarray, face: np.ndarray, rows: tuple[int, int], cols: tuple[int, int]) -> None:
+        self.pix, self.face = pix, face
+        self.rows, self.cols = rows, cols      # inclusive pixel bounds of all fragments: (first, last)
+
+
+_ROW_BLOCK = 8
+"""Triangles are rasterised in blocks of equal row count (8, 16, 32, ... rows, padded): the row arithmetic is
+then plain 2-D broadcasting, with no per-row copies of per-triangle values."""
+
+
+def _raster_spans(
+    uv: np.ndarray, depth: np.ndarray, faces: np.ndarray, size: tuple[int, int], *, near_m: float = 1e-3,
+    scratch: np.ndarray | None = None,
+) -> _Spans | None:
+    """``rasterize_fragments`` with the fragments' bounding box; None when no fragment is visible.
+
+    ``scratch``: a (height * width,) int32 buffer the caller keeps between calls (its content is irrelevant);
+    None allocates one (a fresh buffer costs its page faults on every call).
+
+    Arithmetic per (triangle, row) and per fragment is the same, operation by operation, as in the reference
+    rasteriser this one replaced (kept in tests/rendering/reference_raster.py, which the tests compare it
+    with), so the fragments are identical; only the layout changed: triangles are grouped by row count and
+    their rows laid out as (triangles, rows) blocks, spans expanded with one ``np.repeat`` (pixel index =
+    fragment number + a per-span offset), and the z-buffer and ties resolved only on pixels that more than one
+    fragment covers (found by scattering fragment numbers into an uninitialised pixel buffer: a pixel covered
+    twice keeps only the last number).
     """
     w, h = size
-    empty = (np.empty(0, np.int64), np.empty(0, np.int32))
     if len(faces) == 0:
-        return empty
+        return None
     faces = np.asarray(faces)
     # Per-vertex columns (x[k], y[k], z[k]: vertex k of every triangle) rather than (F, 3) arrays: gathers and
     # arithmetic on contiguous columns cost a fraction of the strided 2-D ones; same values.
@@ -140,11 +177,17 @@ def rasterize_fragments(
         )
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
-        return empty
-    x, y, z = ([c.take(idx) for c in cols] for cols in (x, y, z))
-    area = area.take(idx)
+        return None
     r0 = np.clip(ymin.take(idx), 0, h - 1).astype(np.int64)
     r1 = np.clip(ymax.take(idx), 0, h - 1).astype(np.int64)
+    nrows = r1 - r0 + 1
+    has_rows = nrows > 0                         # a triangle between two pixel rows covers no pixel centre
+    if not has_rows.all():
+        idx, r0, nrows = idx[has_rows], r0[has_rows], nrows[has_rows]
+        if len(idx) == 0:
+            return None
+    x, y, z = ([c.take(idx) for c in cols] for cols in (x, y, z))
+    area = area.take(idx)
     # Plane of 1/z over the screen: iz(x, y) = A x + B y + C.
     iz = [1.0 / c for c in z]
     inv = 1.0 / area
@@ -155,57 +198,93 @@ def rasterize_fragments(
     A = a0 * iz[0] + a1 * iz[1] - (a0 + a1) * iz[2]
     B = b0 * iz[0] + b1 * iz[1] - (b0 + b1) * iz[2]
     C = c0 * iz[0] + c1 * iz[1] + (1.0 - c0 - c1) * iz[2]
-
-    # (triangle, row) pairs. Per-pair copies of per-triangle values come from np.repeat (a sequential copy)
-    # rather than fancy indexing with the pair's triangle index: same values, a fraction of the time.
-    nrows = r1 - r0 + 1
-    n_pairs = int(nrows.sum())
-    first = np.cumsum(nrows) - nrows                              # each triangle's first pair
-    row = (np.repeat(r0 - first, nrows) + np.arange(n_pairs)).astype(np.float64)
-    xl = np.full(n_pairs, np.inf)
-    xr = np.full(n_pairs, -np.inf)
+    # Edges i -> j: a row crosses one when it lies between the ends' y (a horizontal edge never counts).
+    edges = []
     for i, j in ((0, 1), (1, 2), (2, 0)):
-        # Edge i -> j; a row crosses it when it lies between the ends' y (a horizontal edge never counts).
         ya, yb, xa, xb = y[i], y[j], x[i], x[j]
-        lo = np.repeat(np.where(yb != ya, np.minimum(ya, yb), np.inf), nrows)
-        hi = np.repeat(np.maximum(ya, yb), nrows)
-        hit = (row >= lo) & (row <= hi)
         dy = yb - ya
-        xc = row - np.repeat(ya, nrows)
-        xc *= np.repeat(xb - xa, nrows)
-        xc /= np.repeat(np.where(dy != 0.0, dy, 1.0), nrows)
-        xc += np.repeat(xa, nrows)
-        np.minimum(xl, xc, out=xl, where=hit)
-        np.maximum(xr, xc, out=xr, where=hit)
-    with np.errstate(invalid="ignore"):
-        c_start = np.clip(np.ceil(xl), 0, w)
-        c_end = np.clip(np.floor(xr), -1, w - 1)
-    count = np.where(np.isfinite(xl) & np.isfinite(xr), c_end - c_start + 1, 0).clip(0).astype(np.int64)
-    tri = np.repeat(np.arange(len(idx)), nrows)
-    keep = count > 0
-    tri, row, c_start, count = tri[keep], row[keep], c_start[keep], count[keep]
+        edges.append((np.where(yb != ya, np.minimum(ya, yb), np.inf), np.maximum(ya, yb), ya, xb - xa,
+                      np.where(dy != 0.0, dy, 1.0), xa))
+
+    # Blocks of triangles by row count (<= 8, 9-16, 17-32, ...), each laid out as (rows, triangles): the
+    # triangle axis is the long, contiguous one numpy's loops run over.
+    block = np.maximum(np.ceil(np.log2(np.maximum(nrows, 1) / _ROW_BLOCK)), 0).astype(np.int64)
+    blocks = np.unique(block)
+    parts = []                                   # per block: span tri, row, c_start, count
+    for b in blocks:
+        sel = np.flatnonzero(block == b) if len(blocks) > 1 else None       # None: all triangles
+        R = _ROW_BLOCK << int(b)
+        k = np.arange(R)
+        t_r0 = r0 if sel is None else r0.take(sel)
+        t_n = nrows if sel is None else nrows.take(sel)
+        row = (t_r0[None, :] + k[:, None]).astype(np.float64)               # (R, T)
+        xl = xr = None
+        for lo, hi, ya, dx, dy, xa in edges:
+            if sel is not None:
+                lo, hi, ya, dx, dy, xa = (v.take(sel) for v in (lo, hi, ya, dx, dy, xa))
+            hit = row >= lo
+            hit &= row <= hi
+            xc = row - ya
+            xc *= dx
+            xc /= dy
+            xc += xa
+            # min / max over the crossed edges (np.where, then a plain ufunc: numpy's masked ``where=``
+            # ufunc loops cost several times more)
+            lc = np.where(hit, xc, np.inf)
+            rc = np.where(hit, xc, -np.inf)
+            xl = lc if xl is None else np.minimum(xl, lc, out=xl)
+            xr = rc if xr is None else np.maximum(xr, rc, out=xr)
+        with np.errstate(invalid="ignore"):
+            c_start = np.clip(np.ceil(xl), 0, w)
+            c_end = np.clip(np.floor(xr), -1, w - 1)
+        valid = np.isfinite(xl) & np.isfinite(xr) & (k[:, None] < t_n[None, :])   # rows past r1 are padding
+        count = np.where(valid, c_end - c_start + 1, 0).clip(0).astype(np.int64).ravel()
+        keep = np.flatnonzero(count > 0)
+        tri_local = keep % len(t_r0)
+        parts.append(((tri_local if sel is None else sel.take(tri_local)), row.ravel().take(keep),
+                      c_start.ravel().take(keep), count.take(keep)))
+    tri, row, c_start, count = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
     if len(tri) == 0:
-        return empty
-    pix_start = row.astype(np.int64) * w + c_start.astype(np.int64)
-    slope = A.take(tri)
-    iz_start = slope * c_start + B.take(tri) * row + C.take(tri)
-    # Fragments.
+        return None
+    row_i = row.astype(np.int64)
+    col_i = c_start.astype(np.int64)
+    pix_start = row_i * w + col_i
+    # Fragments: pixel = fragment number + (span's first pixel - span's first fragment number).
     m = int(count.sum())
     span_first = np.cumsum(count) - count
-    off = np.arange(m) - np.repeat(span_first, count)
-    pix = np.repeat(pix_start, count) + off
-    izf = np.repeat(iz_start, count) + np.repeat(slope, count) * off
-    # Z-buffer: most pixels hold one fragment (front faces of a surface rarely overlap); only pixels covered
-    # more than once need the (slower) unbuffered maximum.
-    hits = np.bincount(pix, minlength=h * w)
-    multi = hits[pix] > 1
-    win = ~multi
-    if multi.any():
-        m_pix, m_iz = pix[multi], izf[multi]
+    pix = np.arange(m, dtype=np.int64)
+    pix += np.repeat(pix_start - span_first, count)
+    face_of_span = idx.take(tri).astype(np.int32)
+    face = np.repeat(face_of_span, count)
+    rows = (int(row_i.min()), int(row_i.max()))
+    cols = (int(col_i.min()), int((col_i + count - 1).max()))
+    # Pixels covered more than once: scatter fragment numbers, read them back; a pixel whose number differs
+    # from one of its fragments' holds several. Front faces of a surface rarely overlap (none on the
+    # simulator's vessel), so the z-buffer runs on that handful only.
+    owner = scratch if scratch is not None and scratch.shape == (h * w,) else np.empty(h * w, np.int32)
+    frag = np.arange(m, dtype=np.int32)
+    owner[pix] = frag
+    lost = owner.take(pix) != frag
+    if lost.any():
+        flag = np.zeros(h * w, bool)
+        flag[pix[lost]] = True
+        multi = np.flatnonzero(flag.take(pix))
+        span = np.repeat(np.arange(len(tri)), count).take(multi)
+        off = multi - span_first.take(span)
+        slope = A.take(tri.take(span))
+        iz_start = slope * c_start.take(span) + B.take(tri.take(span)) * row.take(span) + C.take(tri.take(span))
+        m_pix, m_iz, m_face = pix.take(multi), iz_start + slope * off, face.take(multi)
         zbuf = np.zeros(h * w)
         np.maximum.at(zbuf, m_pix, m_iz)
-        win[multi] = m_iz >= zbuf[m_pix]
-    return pix[win], idx[np.repeat(tri, count)[win]].astype(np.int32)
+        near = m_iz >= zbuf.take(m_pix)
+        # Equally near: the later triangle in ``faces`` wins (the one a sequential draw would leave on top).
+        fbuf = np.full(h * w, -1, np.int64)
+        np.maximum.at(fbuf, m_pix[near], m_face[near])
+        lose = multi[~(near & (m_face == fbuf.take(m_pix)))]
+        keep_f = np.ones(m, bool)
+        keep_f[lose] = False
+        pix, face = pix[keep_f], face[keep_f]
+    return _Spans(pix, face, rows, cols)
 
 
 class OverlayRenderer:
@@ -234,6 +313,12 @@ class OverlayRenderer:
             nn = np.linalg.norm(n, axis=1, keepdims=True)
             self._normals = np.divide(n, nn, out=np.zeros_like(n), where=nn > 0)
             self._centroids = tri.mean(axis=1)
+        w, h = self.size
+        # Per-eye scratch images, allocated once (the eyes may be drawn on two threads at once): the
+        # rasteriser's pixel buffer, the model's colour layer and its coverage mask.
+        self._luts: dict[tuple[int, int, int], np.ndarray] = {}
+        self._scratch = {eye: (np.empty(h * w, np.int32), np.empty((h, w, 3), np.uint8), np.zeros((h, w), np.uint8))
+                         for eye in ("left", "right")}
         gw = max(60, int(round(self.cfg.gauge_width_frac * self.size[0])))
         self._gauge_left = GaugePainter(gw, "L PSM2", self.cfg)
         self._gauge_right = GaugePainter(gw, "R PSM1", self.cfg)
@@ -289,12 +374,15 @@ class OverlayRenderer:
 
     def _fragments(self, T_cam_preop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Visible model fragments in one camera: flat pixel indices, model face indices, per-fragment shade."""
-        pix, face, shade, local = self._face_fragments(T_cam_preop)
-        return pix, face, shade[local]
+        spans, front, shade = self._face_spans(T_cam_preop)
+        if spans is None:
+            return np.empty(0, np.int64), np.empty(0, np.int32), np.empty(0)
+        return spans.pix, front[spans.face].astype(np.int32), shade[spans.face]
 
-    def _face_fragments(self, T_cam_preop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Fragments with the shade per front face: pix (M,), face (M,), shade (Ff,) of the front faces and each
-        fragment's index into them (M,)."""
+    def _face_spans(self, T_cam_preop: np.ndarray, scratch: np.ndarray | None = None
+                    ) -> tuple[_Spans | None, np.ndarray, np.ndarray]:
+        """The front faces' fragments (``_Spans``; ``face`` indexes the front faces), the front faces' model
+        indices (Ff,) and their shade (Ff,)."""
         R, t = T_cam_preop[:3, :3], T_cam_preop[:3, 3]
         verts = self.model.vertices @ R.T + t
         cents = self._centroids @ R.T + t
@@ -305,37 +393,56 @@ class OverlayRenderer:
             zs = np.where(z > 0, z, np.nan)
             uv = np.stack([self.K[0, 0] * verts[:, 0] / zs + self.K[0, 1] * verts[:, 1] / zs + self.K[0, 2],
                            self.K[1, 1] * verts[:, 1] / zs + self.K[1, 2]], axis=1)
-        pix, local = rasterize_fragments(uv, z, self.model.faces[front], self.size)
-        face = front[local].astype(np.int32)
+        spans = _raster_spans(uv, z, self.model.faces[front], self.size, scratch=scratch)
         cf = cents[front]
         dist = np.sqrt(np.einsum("ij,ij->i", cf, cf))
         cos = np.clip(-facing[front] / np.where(dist > 0, dist, 1.0), 0.0, 1.0)
-        return pix, face, 0.3 + 0.7 * cos, local                    # head-light Lambert + ambient, per face
+        return spans, front, 0.3 + 0.7 * cos                        # head-light Lambert + ambient, per face
 
-    def _draw_model(self, image: np.ndarray, T_cam_preop: np.ndarray, colour: tuple[int, int, int]) -> None:
-        pix, _, shade, local = self._face_fragments(T_cam_preop)
-        if len(pix) == 0:
+    def _draw_model(self, image: np.ndarray, T_cam_preop: np.ndarray, colour: tuple[int, int, int],
+                    eye: str = "left") -> None:
+        """Blend the model into ``image`` (h, w, 3) uint8 BGR, in place, with a darker outline.
+
+        Per pixel the same arithmetic as a per-fragment blend: ``addWeighted(under, 1 - alpha, colour_face,
+        1, 0)`` with ``colour_face = uint8(colour * shade * alpha + 0.5)``, and on the outline (covered pixels
+        with an uncovered 8-neighbour or the image border) ``uint8(float32(blended) * 0.5 + colour * 0.35)``.
+        It runs in OpenCV on the fragments' bounding box: the fragments only scatter their face colour into a
+        colour layer and 255 into a coverage mask; blend, outline (erosion) and the masked copies are C loops.
+        """
+        owner, layer, mask = self._scratch[eye]
+        spans, _, shade = self._face_spans(T_cam_preop, owner)
+        if spans is None:
             return
-        w = self.size[0]
         a = float(self.cfg.alpha)
-        # Pixels as 3-byte records: gathering and scattering whole BGR pixels by flat index costs a third of
-        # the (M, 3) fancy indexing; the colour is computed per face (F) and gathered, not per fragment (M).
-        px = image.reshape(-1).view(np.dtype((np.void, 3)))
         base = np.asarray(colour, np.float32)
-        col = (base[None, :] * (shade.astype(np.float32) * a)[:, None] + 0.5).astype(np.uint8)  # (F, 3)
-        under = px.take(pix).view(np.uint8).reshape(-1, 3)
-        blended = cv2.addWeighted(under, 1.0 - a, col.take(local, axis=0), 1.0, 0.0)
-        px[pix] = np.ascontiguousarray(blended).reshape(-1).view(px.dtype)
-        # A thin darker outline (mask minus its erosion, on the model's bounding box only).
-        rows, cols = np.divmod(pix, w)
-        r0, c0 = rows.min() - 1, cols.min() - 1
-        mask = np.zeros((rows.max() - r0 + 2, cols.max() - c0 + 2), np.uint8)
-        mask[rows - r0, cols - c0] = 1
-        edge = mask > cv2.erode(mask, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        er, ec = np.nonzero(edge)
-        e = (er + r0) * w + (ec + c0)
-        on = px.take(e).view(np.uint8).reshape(-1, 3)
-        px[e] = (on.astype(np.float32) * 0.5 + base * 0.35).astype(np.uint8).reshape(-1).view(px.dtype)
+        col = (base[None, :] * (shade.astype(np.float32) * a)[:, None] + 0.5).astype(np.uint8)  # (Ff, 3)
+        # Pixels as 3-byte records: gathering and scattering whole BGR pixels costs a third of (M, 3) indexing.
+        rec = np.dtype((np.void, 3))
+        (r0, r1), (c0, c1) = spans.rows, spans.cols
+        box = (slice(r0, r1 + 1), slice(c0, c1 + 1))
+        mask[box] = 0
+        mask.reshape(-1)[spans.pix] = 255
+        layer.reshape(-1).view(rec)[spans.pix] = col.view(rec).reshape(-1).take(spans.face)
+        roi, m_roi = image[box], mask[box]
+        blended = cv2.addWeighted(roi, 1.0 - a, layer[box], 1.0, 0.0)
+        cv2.copyTo(blended, m_roi, roi)
+        # The outline: covered pixels minus the covered pixels' 3x3 erosion; outside the image counts as
+        # uncovered (an erosion of the box sees beyond it only 0s or the image border: the box holds every
+        # covered pixel).
+        inner = cv2.erode(m_roi, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        edge = cv2.subtract(m_roi, inner)
+        cv2.copyTo(cv2.LUT(blended, self._outline_lut(colour)), edge, roi)
+
+    def _outline_lut(self, colour: tuple[int, int, int]) -> np.ndarray:
+        """(256, 1, 3) uint8 per-channel table v -> uint8(float32(v) * 0.5 + float32(colour) * 0.35): the
+        outline's darkening, exact in float32 for every byte value."""
+        key = tuple(int(c) for c in colour)
+        lut = self._luts.get(key)
+        if lut is None:
+            v = np.arange(256, dtype=np.float32)[:, None]
+            lut = (v * 0.5 + np.asarray(key, np.float32)[None, :] * 0.35).astype(np.uint8).reshape(256, 1, 3)
+            self._luts[key] = lut
+        return lut
 
     # ------------------------------------------------------------------ banners
     def _banner(self, image: np.ndarray, text: str, *, y_frac: float, colour: tuple[int, int, int], big: bool) -> None:
@@ -405,7 +512,7 @@ class OverlayRenderer:
 
         def draw_eye(img: np.ndarray, eye: str) -> np.ndarray:
             if draw_model:
-                self._draw_model(img, self.T_rect_preop(T_ecm_preop, eye), colour)
+                self._draw_model(img, self.T_rect_preop(T_ecm_preop, eye), colour, eye)
             if show_gauges:
                 for side, d in (("left", psm2), ("right", psm1)):
                     x, y, _, _ = self.gauge_rect(side)
