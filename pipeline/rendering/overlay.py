@@ -131,9 +131,9 @@ class _Spans:
         self.rows, self.cols = rows, cols      # inclusive pixel bounds of all fragments: (first, last)
 
 
-_ROW_BLOCK = 8
-"""Triangles are rasterised in blocks of equal row count (8, 16, 32, ... rows, padded): the row arithmetic is
-then plain 2-D broadcasting, with no per-row copies of per-triangle values."""
+_ROW_BLOCK = 4
+"""Trapezoids are rasterised in blocks of equal row count (4, 8, 16, ... rows, padded): the row arithmetic is
+then plain 2-D broadcasting, with no per-row copies of per-trapezoid values."""
 
 
 def _raster_spans(
@@ -187,61 +187,98 @@ def _raster_spans(
         if len(idx) == 0:
             return None
     x, y, z = ([c.take(idx) for c in cols] for cols in (x, y, z))
-    area = area.take(idx)
-    # Plane of 1/z over the screen: iz(x, y) = A x + B y + C.
-    iz = [1.0 / c for c in z]
-    inv = 1.0 / area
-    a0, b0 = (y[1] - y[2]) * inv, (x[2] - x[1]) * inv
-    a1, b1 = (y[2] - y[0]) * inv, (x[0] - x[2]) * inv
-    c0 = (x[1] * y[2] - x[2] * y[1]) * inv
-    c1 = (x[2] * y[0] - x[0] * y[2]) * inv
-    A = a0 * iz[0] + a1 * iz[1] - (a0 + a1) * iz[2]
-    B = b0 * iz[0] + b1 * iz[1] - (b0 + b1) * iz[2]
-    C = c0 * iz[0] + c1 * iz[1] + (1.0 - c0 - c1) * iz[2]
-    # Edges i -> j: a row crosses one when it lies between the ends' y (a horizontal edge never counts).
-    edges = []
-    for i, j in ((0, 1), (1, 2), (2, 0)):
-        ya, yb, xa, xb = y[i], y[j], x[i], x[j]
-        dy = yb - ya
-        edges.append((np.where(yb != ya, np.minimum(ya, yb), np.inf), np.maximum(ya, yb), ya, xb - xa,
-                      np.where(dy != 0.0, dy, 1.0), xa))
+    r1 = r0 + nrows - 1
+    # Each triangle as two trapezoids: the rows above its middle vertex (y < y_mid) and the rest. A row of
+    # the upper one crosses exactly the long edge (top -> bottom vertex) and the upper short edge, a row of
+    # the lower one the long edge and the lower short edge, and the row through the middle vertex, when it is
+    # a pixel row, the upper short edge as well; a horizontal edge is crossed by none. That is the set of
+    # edges whose y range holds the row, over which the span's ends are the min and max crossing, so no
+    # per-row test of all three edges is needed. Each crossing uses its edge's own orientation (i -> j of the
+    # face), ``(row - y_i) * (x_j - x_i) / (y_j - y_i) + x_i``, so every span is bit for bit what testing
+    # every edge gives (tests/rendering/reference_raster.py).
+    yy = np.stack(y)                                             # (3, T)
+    top = np.argmin(yy, axis=0)
+    bot = 2 - np.argmax(yy[::-1], axis=0)                        # the last maximum: top != bot unless flat
+    mid = 3 - top - bot
+    tt = np.arange(len(idx))
+    y_mid = yy.ravel().take(mid * len(idx) + tt)
+    # Edge k (vertex k -> k + 1) misses vertex k + 2: the edge missing vertex v is v + 1.
+    e_long, e_up, e_low = (mid + 1) % 3, (bot + 1) % 3, (top + 1) % 3
+    # Edge k runs from vertex k to vertex k + 1: (3, T) start y, dx, dy (1 where horizontal), start x.
+    xx = np.stack(x)
+    edx = np.stack([xx[1] - xx[0], xx[2] - xx[1], xx[0] - xx[2]])
+    edy = np.stack([yy[1] - yy[0], yy[2] - yy[1], yy[0] - yy[2]])
+    flat = edy == 0.0
+    n_tri = len(idx)
+    params = [v.ravel() for v in (yy, edx, np.where(flat, 1.0, edy), xx)]
+    flat = flat.ravel()
 
-    # Blocks of triangles by row count (<= 8, 9-16, 17-32, ...), each laid out as (rows, triangles): the
-    # triangle axis is the long, contiguous one numpy's loops run over.
-    block = np.maximum(np.ceil(np.log2(np.maximum(nrows, 1) / _ROW_BLOCK)), 0).astype(np.int64)
+    def edge_params(e: np.ndarray, t: np.ndarray) -> list[np.ndarray]:
+        """(ya, dx, dy, xa) of edge e[i] of triangle t[i]."""
+        at = e * n_tri + t
+        return [p.take(at) for p in params]
+
+    mid_row = np.ceil(y_mid).astype(np.int64)                    # first pixel row at or below y_mid
+    up_n = np.clip(np.minimum(r1, mid_row - 1) - r0 + 1, 0, None)
+    low_r0 = np.maximum(r0, mid_row)
+    low_n = np.clip(r1 - low_r0 + 1, 0, None)
+    # The lower short edge, when horizontal (y_mid = y_bot), is crossed by no row: the long edge stands in
+    # for it (a duplicate crossing changes neither min nor max).
+    e_low2 = np.where(flat.take(e_low * n_tri + tt), e_long, e_low)
+    # The row through the middle vertex also crosses the upper short edge (unless that edge is horizontal).
+    on_mid = (low_r0.astype(np.float64) == y_mid) & ~flat.take(e_up * n_tri + tt) & (low_n > 0)
+    n_up = n_tri
+    trap_tri = np.concatenate([tt, tt])
+    trap_r0 = np.concatenate([r0, low_r0])
+    trap_n = np.concatenate([up_n, low_n])
+    e1 = np.concatenate([e_long, e_long])
+    e2 = np.concatenate([e_up, e_low2])
+    live = np.flatnonzero(trap_n > 0)
+    trap_tri, trap_r0, trap_n, e1, e2 = (v.take(live) for v in (trap_tri, trap_r0, trap_n, e1, e2))
+    trap_mid = np.flatnonzero(on_mid.take(trap_tri) & (live >= n_up))   # lower trapezoids with that extra row
+    P1, P2 = edge_params(e1, trap_tri), edge_params(e2, trap_tri)
+
+    # Blocks of trapezoids by row count (<= 4, 5-8, 9-16, ...), each laid out as (rows, trapezoids): the
+    # trapezoid axis is the long, contiguous one numpy's loops run over.
+    block = np.maximum(np.ceil(np.log2(trap_n / _ROW_BLOCK)), 0).astype(np.int64)
     blocks = np.unique(block)
     parts = []                                   # per block: span tri, row, c_start, count
     for b in blocks:
-        sel = np.flatnonzero(block == b) if len(blocks) > 1 else None       # None: all triangles
+        sel = np.flatnonzero(block == b) if len(blocks) > 1 else None       # None: all trapezoids
         R = _ROW_BLOCK << int(b)
         k = np.arange(R)
-        t_r0 = r0 if sel is None else r0.take(sel)
-        t_n = nrows if sel is None else nrows.take(sel)
-        row = (t_r0[None, :] + k[:, None]).astype(np.float64)               # (R, T)
-        xl = xr = None
-        for lo, hi, ya, dx, dy, xa in edges:
-            if sel is not None:
-                lo, hi, ya, dx, dy, xa = (v.take(sel) for v in (lo, hi, ya, dx, dy, xa))
-            hit = row >= lo
-            hit &= row <= hi
-            xc = row - ya
+
+        def pick(v: np.ndarray) -> np.ndarray:
+            return v if sel is None else v.take(sel)
+
+        row = (pick(trap_r0)[None, :] + k[:, None]).astype(np.float64)     # (R, T)
+        crossings = []
+        for ya, dx, dy, xa in (P1, P2):
+            xc = row - pick(ya)
+            xc *= pick(dx)
+            xc /= pick(dy)
+            xc += pick(xa)
+            crossings.append(xc)
+        xl = np.minimum(crossings[0], crossings[1])
+        xr = np.maximum(crossings[0], crossings[1], out=crossings[1])
+        extra = trap_mid if sel is None else np.flatnonzero(np.isin(sel, trap_mid))
+        if len(extra):
+            g = extra if sel is None else sel.take(extra)
+            tri_e = trap_tri.take(g)
+            ya, dx, dy, xa = edge_params(e_up.take(tri_e), tri_e)
+            xc = row[0].take(extra) - ya
             xc *= dx
             xc /= dy
             xc += xa
-            # min / max over the crossed edges (np.where, then a plain ufunc: numpy's masked ``where=``
-            # ufunc loops cost several times more)
-            lc = np.where(hit, xc, np.inf)
-            rc = np.where(hit, xc, -np.inf)
-            xl = lc if xl is None else np.minimum(xl, lc, out=xl)
-            xr = rc if xr is None else np.maximum(xr, rc, out=xr)
-        with np.errstate(invalid="ignore"):
-            c_start = np.clip(np.ceil(xl), 0, w)
-            c_end = np.clip(np.floor(xr), -1, w - 1)
-        valid = np.isfinite(xl) & np.isfinite(xr) & (k[:, None] < t_n[None, :])   # rows past r1 are padding
-        count = np.where(valid, c_end - c_start + 1, 0).clip(0).astype(np.int64).ravel()
+            xl[0, extra] = np.minimum(xl[0].take(extra), xc)
+            xr[0, extra] = np.maximum(xr[0].take(extra), xc)
+        c_start = np.clip(np.ceil(xl), 0, w)
+        c_end = np.clip(np.floor(xr), -1, w - 1)
+        count = np.where(k[:, None] < pick(trap_n)[None, :], c_end - c_start + 1, 0)  # rows past the end: padding
+        count = count.clip(0).astype(np.int64).ravel()
         keep = np.flatnonzero(count > 0)
-        tri_local = keep % len(t_r0)
-        parts.append(((tri_local if sel is None else sel.take(tri_local)), row.ravel().take(keep),
+        t_local = keep % row.shape[1]
+        parts.append((trap_tri.take(t_local if sel is None else sel.take(t_local)), row.ravel().take(keep),
                       c_start.ravel().take(keep), count.take(keep)))
     tri, row, c_start, count = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
     if len(tri) == 0:
@@ -271,8 +308,9 @@ def _raster_spans(
         multi = np.flatnonzero(flag.take(pix))
         span = np.repeat(np.arange(len(tri)), count).take(multi)
         off = multi - span_first.take(span)
-        slope = A.take(tri.take(span))
-        iz_start = slope * c_start.take(span) + B.take(tri.take(span)) * row.take(span) + C.take(tri.take(span))
+        A, B, C = _inverse_depth_plane(*([c.take(tri.take(span)) for c in vc] for vc in (x, y, z)))
+        slope = A
+        iz_start = slope * c_start.take(span) + B * row.take(span) + C
         m_pix, m_iz, m_face = pix.take(multi), iz_start + slope * off, face.take(multi)
         zbuf = np.zeros(h * w)
         np.maximum.at(zbuf, m_pix, m_iz)
@@ -285,6 +323,23 @@ def _raster_spans(
         keep_f[lose] = False
         pix, face = pix[keep_f], face[keep_f]
     return _Spans(pix, face, rows, cols)
+
+
+def _inverse_depth_plane(x: list[np.ndarray], y: list[np.ndarray], z: list[np.ndarray]
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane of 1/z over the screen, iz(u, v) = A u + B v + C, of triangles given by vertex columns (3 x (T,)
+    px, px, m): exact, since 1/z is affine in screen space under a pinhole projection."""
+    area = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
+    iz = [1.0 / c for c in z]
+    inv = 1.0 / area
+    a0, b0 = (y[1] - y[2]) * inv, (x[2] - x[1]) * inv
+    a1, b1 = (y[2] - y[0]) * inv, (x[0] - x[2]) * inv
+    c0 = (x[1] * y[2] - x[2] * y[1]) * inv
+    c1 = (x[2] * y[0] - x[0] * y[2]) * inv
+    A = a0 * iz[0] + a1 * iz[1] - (a0 + a1) * iz[2]
+    B = b0 * iz[0] + b1 * iz[1] - (b0 + b1) * iz[2]
+    C = c0 * iz[0] + c1 * iz[1] + (1.0 - c0 - c1) * iz[2]
+    return A, B, C
 
 
 class OverlayRenderer:
@@ -317,7 +372,7 @@ class OverlayRenderer:
         # Per-eye scratch images, allocated once (the eyes may be drawn on two threads at once): the
         # rasteriser's pixel buffer, the model's colour layer and its coverage mask.
         self._luts: dict[tuple[int, int, int], np.ndarray] = {}
-        self._scratch = {eye: (np.empty(h * w, np.int32), np.empty((h, w, 3), np.uint8), np.zeros((h, w), np.uint8))
+        self._scratch = {eye: (np.empty(h * w, np.int32), np.empty((h, w, 4), np.uint8), np.zeros((h, w), np.uint8))
                          for eye in ("left", "right")}
         gw = max(60, int(round(self.cfg.gauge_width_frac * self.size[0])))
         self._gauge_left = GaugePainter(gw, "L PSM2", self.cfg)
@@ -415,32 +470,32 @@ class OverlayRenderer:
             return
         a = float(self.cfg.alpha)
         base = np.asarray(colour, np.float32)
-        col = (base[None, :] * (shade.astype(np.float32) * a)[:, None] + 0.5).astype(np.uint8)  # (Ff, 3)
-        # Pixels as 3-byte records: gathering and scattering whole BGR pixels costs a third of (M, 3) indexing.
-        rec = np.dtype((np.void, 3))
+        col = np.zeros((len(shade), 4), np.uint8)          # BGR + a pad byte: one uint32 per pixel to scatter
+        col[:, :3] = (base[None, :] * (shade.astype(np.float32) * a)[:, None] + 0.5).astype(np.uint8)
         (r0, r1), (c0, c1) = spans.rows, spans.cols
         box = (slice(r0, r1 + 1), slice(c0, c1 + 1))
         mask[box] = 0
         mask.reshape(-1)[spans.pix] = 255
-        layer.reshape(-1).view(rec)[spans.pix] = col.view(rec).reshape(-1).take(spans.face)
+        layer.reshape(-1).view(np.uint32)[spans.pix] = col.reshape(-1).view(np.uint32).take(spans.face)
         roi, m_roi = image[box], mask[box]
-        blended = cv2.addWeighted(roi, 1.0 - a, layer[box], 1.0, 0.0)
+        blended = cv2.addWeighted(roi, 1.0 - a, cv2.cvtColor(layer[box], cv2.COLOR_BGRA2BGR), 1.0, 0.0)
         cv2.copyTo(blended, m_roi, roi)
         # The outline: covered pixels minus the covered pixels' 3x3 erosion; outside the image counts as
         # uncovered (an erosion of the box sees beyond it only 0s or the image border: the box holds every
-        # covered pixel).
+        # covered pixel). A few thousand pixels: darkened by table lookup on their own.
         inner = cv2.erode(m_roi, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        edge = cv2.subtract(m_roi, inner)
-        cv2.copyTo(cv2.LUT(blended, self._outline_lut(colour)), edge, roi)
+        er, ec = np.nonzero(cv2.subtract(m_roi, inner))
+        on = blended[er, ec]                                                  # (E, 3)
+        roi[er, ec] = self._outline_lut(colour)[on, np.arange(3)]
 
     def _outline_lut(self, colour: tuple[int, int, int]) -> np.ndarray:
-        """(256, 1, 3) uint8 per-channel table v -> uint8(float32(v) * 0.5 + float32(colour) * 0.35): the
+        """(256, 3) uint8 per-channel table v -> uint8(float32(v) * 0.5 + float32(colour) * 0.35): the
         outline's darkening, exact in float32 for every byte value."""
         key = tuple(int(c) for c in colour)
         lut = self._luts.get(key)
         if lut is None:
             v = np.arange(256, dtype=np.float32)[:, None]
-            lut = (v * 0.5 + np.asarray(key, np.float32)[None, :] * 0.35).astype(np.uint8).reshape(256, 1, 3)
+            lut = (v * 0.5 + np.asarray(key, np.float32)[None, :] * 0.35).astype(np.uint8)
             self._luts[key] = lut
         return lut
 
