@@ -166,28 +166,32 @@ def postprocess_mask(mask: np.ndarray, *, erosion_px: int, min_object_px: int) -
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"mask has shape {m.shape}, expected (h, w)")
-    m = m.astype(np.uint8)
-    if m.size == 0 or not m.any():
-        return m.astype(bool)
+    m = np.ascontiguousarray(m if m.dtype == np.bool_ else m != 0).view(np.uint8)   # 0 / 1, no copy for bool
+    if m.size == 0 or not cv2.countNonZero(m):
+        return np.zeros(m.shape, bool)
     # Work on the mask's bounding box grown by the erosion radius: every disc that touches a vessel pixel lies
     # inside it (or meets the image border, which erodes nothing either way), so the result is the same as on
     # the whole image at a fraction of the cost (the vessel covers ~10 % of a frame).
     h, w = m.shape
-    rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
+    bx, by, bw, bh = cv2.boundingRect(m)
     pad = max(int(erosion_px), 0) + 1
-    r0, r1 = max(int(rows[0]) - pad, 0), min(int(rows[-1]) + 1 + pad, h)
-    c0, c1 = max(int(cols[0]) - pad, 0), min(int(cols[-1]) + 1 + pad, w)
+    r0, r1 = max(by - pad, 0), min(by + bh + pad, h)
+    c0, c1 = max(bx - pad, 0), min(bx + bw + pad, w)
     roi = m[r0:r1, c0:c1]
     if erosion_px > 0:
         # A constant 1 outside: the image border does not erode the mask; inside the image, the box's own
         # border is at least ``pad`` px from any vessel pixel, so no disc of a vessel pixel reaches past it.
         roi = cv2.erode(roi, disc(erosion_px), borderType=cv2.BORDER_CONSTANT, borderValue=1)
     if min_object_px > 1:
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(roi, connectivity=8)
+        # 16-bit labels where they cannot overflow (8-connected components of an a x b box number at most
+        # ceil(a/2) ceil(b/2)): OpenCV's labelling runs about twice as fast on them.
+        rh, rw = roi.shape
+        ltype = cv2.CV_16U if ((rh + 1) // 2) * ((rw + 1) // 2) < 65535 else cv2.CV_32S
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(roi, connectivity=8, ltype=ltype)
         keep = stats[:, cv2.CC_STAT_AREA] >= min_object_px
         keep[0] = False  # background
-        roi = keep[labels]
+        if not keep[1:].all():       # the usual frame has no small component: the mask stays as it is
+            roi = keep[labels]
     out = np.zeros((h, w), bool)
     out[r0:r1, c0:c1] = roi
     return out
