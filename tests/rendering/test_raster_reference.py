@@ -1,0 +1,107 @@
+"""The overlay's rasteriser and model blend pinned against the former implementations (reference_raster.py)
+and a hand-computed triangle: the same fragments and the same pixels, exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.geometry.transforms import from_euler
+from pipeline.registration.preop import PreopModel
+from pipeline.rendering.overlay import model_colour, rasterize, rasterize_fragments
+
+from . import reference_raster as ref
+from .test_overlay import FAR, H, POSE, W, renderer
+
+SIZE = (W, H)
+
+
+def random_scene(rng: np.random.Generator, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random triangles of every kind: big and tiny, off-screen, behind the near plane, degenerate, and with
+    integer vertices (pixel centres exactly on edges and vertices, rows through vertices, horizontal edges,
+    coplanar overlaps that tie in depth)."""
+    n_v = int(rng.integers(3, 40))
+    n_f = int(rng.integers(1, 60))
+    if k % 4 == 0:                                   # large, crossing the image border: a few only
+        uv, n_f = rng.uniform(-80, 720, (n_v, 2)), min(n_f, 4)
+    elif k % 4 == 1:
+        uv = rng.uniform(100, 130, (n_v, 2))
+    else:
+        uv = np.round(rng.uniform(-5, 30 if k % 4 == 2 else 120, (n_v, 2)))
+    depth = rng.uniform(0.05, 0.2, n_v) if k % 3 else np.full(n_v, 0.1)   # constant: ties everywhere
+    depth[rng.random(n_v) < 0.05] = -0.1
+    faces = rng.integers(0, n_v, (n_f, 3))
+    return uv, depth, faces
+
+
+class TestAgainstReference:
+    def test_random_scenes_same_face_image(self):
+        rng = np.random.default_rng(7)
+        covered = ties = 0
+        for k in range(200):
+            uv, depth, faces = random_scene(rng, k)
+            expected = ref.face_image(uv, depth, faces, SIZE)
+            np.testing.assert_array_equal(rasterize(uv, depth, faces, SIZE), expected, err_msg=f"scene {k}")
+            pix, _ = ref.rasterize_fragments(uv, depth, faces, SIZE)
+            covered += len(np.unique(pix))
+            ties += len(pix) - len(np.unique(pix))
+        # The scenes exercise what they are meant to: many pixels, and tied fragments the new code resolves.
+        assert covered > 1_000_000 and ties > 10_000, (covered, ties)
+
+    def test_one_fragment_per_pixel(self):
+        rng = np.random.default_rng(8)
+        for k in range(50):
+            pix, face = rasterize_fragments(*random_scene(rng, k), SIZE)
+            assert len(np.unique(pix)) == len(pix) and face.dtype == np.int32
+
+    def test_hand_computed_triangle(self):
+        # (0.5, 0.5), (4.5, 0.5), (0.5, 4.5): the pixel centres (u, v) with u, v >= 1 and u + v <= 5 (the
+        # hypotenuse u + v = 5 is inclusive): rows 1..4 hold 4, 3, 2, 1 pixels.
+        uv = np.array([[0.5, 0.5], [4.5, 0.5], [0.5, 4.5]])
+        ids = rasterize(uv, np.full(3, 0.1), np.array([[0, 1, 2]]), SIZE)
+        v, u = np.nonzero(ids == 0)
+        assert sorted(zip(v.tolist(), u.tolist())) == [(a, b) for a in range(1, 5) for b in range(1, 6 - a)]
+        assert (ids >= 0).sum() == 10
+
+    def test_nearer_of_two_overlapping_wins_and_ties_go_to_the_later(self):
+        uv = np.array([[10.0, 10.0], [40.0, 10.0], [10.0, 40.0]] * 2)
+        faces = np.array([[0, 1, 2], [3, 4, 5]])
+        near_second = rasterize(uv, np.array([0.2] * 3 + [0.1] * 3), faces, SIZE)
+        near_first = rasterize(uv, np.array([0.1] * 3 + [0.2] * 3), faces, SIZE)
+        tie = rasterize(uv, np.full(6, 0.1), faces, SIZE)
+        assert set(np.unique(near_second)) == {-1, 1} and set(np.unique(near_first)) == {-1, 0}
+        assert set(np.unique(tie)) == {-1, 1}
+
+
+def fine_tube() -> PreopModel:
+    """A vessel-sized tube with ~3k faces (the simulator's vessel has 7k), triangles a few pixels across."""
+    mesh = trimesh.creation.cylinder(radius=0.004, height=0.08, sections=48)
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    return PreopModel.from_arrays(mesh.subdivide().subdivide().vertices, mesh.subdivide().subdivide().faces,
+                                  sample_points=100)
+
+
+class TestModelPixels:
+    @pytest.mark.parametrize("pose", [
+        POSE,
+        from_euler([30.0, 0.0, 10.0], [0.0, 0.0, 0.08]),
+        from_euler([80.0, 40.0, -20.0], [0.01, 0.004, 0.05]),      # end-on: fronts overlap at the rim
+        from_euler([5.0, -60.0, 0.0], [0.03, -0.01, 0.04]),       # partly outside the image
+    ])
+    def test_same_pixels_as_the_former_blend(self, pose):
+        model = fine_tube()
+        r = renderer(model)
+        rng = np.random.default_rng(3)
+        img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        colour = model_colour(FAR, FAR, r.cfg)
+        drawn = 0
+        for eye in ("left", "right"):
+            T = r.T_rect_preop(pose, eye)
+            expected, got = img.copy(), img.copy()
+            ref.draw_model(r, expected, T, colour)
+            r._draw_model(got, T, colour, eye)
+            diff = np.abs(expected.astype(int) - got.astype(int))
+            assert diff.max() == 0, f"{eye}: {np.count_nonzero(diff.max(axis=2))} pixels differ, max {diff.max()}"
+            drawn += np.count_nonzero((expected != img).any(axis=2))
+        assert drawn > 1000
