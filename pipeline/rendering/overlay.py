@@ -241,7 +241,7 @@ def _raster_spans(
     # Blocks of trapezoids by row count (<= 4, 5-8, 9-16, ...), each laid out as (rows, trapezoids): the
     # trapezoid axis is the long, contiguous one numpy's loops run over.
     block = np.maximum(np.ceil(np.log2(trap_n / _ROW_BLOCK)), 0).astype(np.int64)
-    blocks = np.unique(block)
+    blocks = np.flatnonzero(np.bincount(block))
     parts = []                                   # per block: span tri, row, c_start, count
     for b in blocks:
         sel = np.flatnonzero(block == b) if len(blocks) > 1 else None       # None: all trapezoids
@@ -434,14 +434,20 @@ class OverlayRenderer:
             return np.empty(0, np.int64), np.empty(0, np.int32), np.empty(0)
         return spans.pix, front[spans.face].astype(np.int32), shade[spans.face]
 
-    def _face_spans(self, T_cam_preop: np.ndarray, scratch: np.ndarray | None = None
+    def _rotated(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The model's vertices (V, 3), face centroids (F, 3) and face normals (F, 3) rotated by R (3, 3)."""
+        return self.model.vertices @ R.T, self._centroids @ R.T, self._normals @ R.T
+
+    def _face_spans(self, T_cam_preop: np.ndarray, scratch: np.ndarray | None = None,
+                    rotated: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                     ) -> tuple[_Spans | None, np.ndarray, np.ndarray]:
         """The front faces' fragments (``_Spans``; ``face`` indexes the front faces), the front faces' model
-        indices (Ff,) and their shade (Ff,)."""
+        indices (Ff,) and their shade (Ff,). ``rotated``: ``_rotated`` of this pose's rotation, when known."""
         R, t = T_cam_preop[:3, :3], T_cam_preop[:3, 3]
-        verts = self.model.vertices @ R.T + t
-        cents = self._centroids @ R.T + t
-        facing = np.einsum("ij,ij->i", self._normals @ R.T, cents)   # < 0: the face looks at the camera
+        v_rot, c_rot, n_rot = rotated if rotated is not None else self._rotated(R)
+        verts = v_rot + t
+        cents = c_rot + t
+        facing = np.einsum("ij,ij->i", n_rot, cents)                # < 0: the face looks at the camera
         front = np.flatnonzero(facing < 0)
         z = verts[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -455,7 +461,7 @@ class OverlayRenderer:
         return spans, front, 0.3 + 0.7 * cos                        # head-light Lambert + ambient, per face
 
     def _draw_model(self, image: np.ndarray, T_cam_preop: np.ndarray, colour: tuple[int, int, int],
-                    eye: str = "left") -> None:
+                    eye: str = "left", rotated: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         """Blend the model into ``image`` (h, w, 3) uint8 BGR, in place, with a darker outline.
 
         Per pixel the same arithmetic as a per-fragment blend: ``addWeighted(under, 1 - alpha, colour_face,
@@ -465,7 +471,7 @@ class OverlayRenderer:
         colour layer and 255 into a coverage mask; blend, outline (erosion) and the masked copies are C loops.
         """
         owner, layer, mask = self._scratch[eye]
-        spans, _, shade = self._face_spans(T_cam_preop, owner)
+        spans, _, shade = self._face_spans(T_cam_preop, owner, rotated)
         if spans is None:
             return
         a = float(self.cfg.alpha)
@@ -564,10 +570,17 @@ class OverlayRenderer:
 
         draw_model = show_model and self.model is not None and pose_ok
         colour = model_colour(psm1, psm2, self.cfg, stale=stale) if draw_model else None
+        poses = rotated = None
+        if draw_model:
+            poses = {eye: self.T_rect_preop(T_ecm_preop, eye) for eye in ("left", "right")}
+            # Rectified eyes differ by a translation only: where the two rotations are the same numbers, the
+            # rotated model is computed once (the same values each eye would compute).
+            if np.array_equal(poses["left"][:3, :3], poses["right"][:3, :3]):
+                rotated = self._rotated(poses["left"][:3, :3])
 
         def draw_eye(img: np.ndarray, eye: str) -> np.ndarray:
             if draw_model:
-                self._draw_model(img, self.T_rect_preop(T_ecm_preop, eye), colour, eye)
+                self._draw_model(img, poses[eye], colour, eye, rotated)
             if show_gauges:
                 for side, d in (("left", psm2), ("right", psm1)):
                     x, y, _, _ = self.gauge_rect(side)
