@@ -5,10 +5,20 @@ Projection (paper Eq. 3-4, on the rectified pair the pipeline works in): a model
 by a pure x translation of the baseline b, at the same point shifted by ``-b`` along x in the right one
 (u_right = u_left - f b / z). Rectified images have no distortion, so the pinhole ``K`` is exact.
 
-The model is drawn as filled, flat-shaded triangles through a small vectorised z-buffer rasteriser (numpy:
-per-triangle bounding boxes expanded to pixel fragments, barycentric inside test, nearest 1/z per pixel),
-blended with ``cfg.alpha`` and coloured by the smaller of the two instruments' distances. Front-facing
-triangles only (the model's winding is made outward by ``PreopModel``).
+The model is drawn as filled, flat-shaded triangles through a small vectorised scan-line rasteriser (numpy:
+each triangle split at its middle vertex into two trapezoids, each row's span between two edge crossings,
+pixel centres on edges included; the nearest 1/z wins where front faces overlap), blended with ``cfg.alpha``
+and coloured by the smaller of the two instruments' distances, with a darker one-pixel outline. Front-facing
+triangles only (the model's winding is made outward by ``PreopModel``). The fragments only scatter their face
+colour and coverage into per-eye scratch images; the blend, the outline (coverage minus its 3x3 erosion) and
+the masked copies run in OpenCV on the model's bounding box. The rotated model is computed once for both
+eyes (rectified eyes differ by a translation).
+
+Cost on the simulator (7320 faces, ~3460 front-facing and ~30 400 pixels per eye, 640x360), CPU time of the
+whole rendering stage for both eyes, measured interleaved with the former per-fragment code (2026-12-18, the
+shared 2-core machine at load 12-15, so only the ratio carries): about 0.7x the former (docs/run.md, "Where
+the time goes"); the pixels are identical (tests/rendering/test_raster_reference.py pins them to the former
+code).
 """
 
 from __future__ import annotations
@@ -145,13 +155,16 @@ def _raster_spans(
     ``scratch``: a (height * width,) int32 buffer the caller keeps between calls (its content is irrelevant);
     None allocates one (a fresh buffer costs its page faults on every call).
 
-    Arithmetic per (triangle, row) and per fragment is the same, operation by operation, as in the reference
-    rasteriser this one replaced (kept in tests/rendering/reference_raster.py, which the tests compare it
-    with), so the fragments are identical; only the layout changed: triangles are grouped by row count and
-    their rows laid out as (triangles, rows) blocks, spans expanded with one ``np.repeat`` (pixel index =
-    fragment number + a per-span offset), and the z-buffer and ties resolved only on pixels that more than one
-    fragment covers (found by scattering fragment numbers into an uninitialised pixel buffer: a pixel covered
-    twice keeps only the last number).
+    The fragments are exactly those of the reference rasteriser this one replaced (kept as
+    tests/rendering/reference_raster.py; the tests compare both): each row's span ends are the same crossings,
+    computed by the same floating-point operations, and the same 1/z decides which fragment is nearest. What
+    changed is the work: each triangle becomes two trapezoids (rows above its middle vertex, and the rest), so
+    a row computes two edge crossings instead of testing three edges with masked ufuncs; trapezoids are laid
+    out in (rows, trapezoids) blocks of 4, 8, 16, ... rows (2-D broadcasting, no per-row copies of
+    per-trapezoid values); spans become fragments with one ``np.repeat``; and the 1/z plane and the z-buffer
+    are computed only for pixels that more than one fragment covers (found by scattering fragment numbers into
+    ``scratch`` and reading them back), which front faces of a surface rarely share (none on the simulator).
+    Ties in 1/z go to the later triangle in ``faces``, as the reference's sequential scatter left them.
     """
     w, h = size
     if len(faces) == 0:
@@ -237,6 +250,7 @@ def _raster_spans(
     trap_tri, trap_r0, trap_n, e1, e2 = (v.take(live) for v in (trap_tri, trap_r0, trap_n, e1, e2))
     trap_mid = np.flatnonzero(on_mid.take(trap_tri) & (live >= n_up))   # lower trapezoids with that extra row
     P1, P2 = edge_params(e1, trap_tri), edge_params(e2, trap_tri)
+    trap_r0f = trap_r0.astype(np.float64)
 
     # Blocks of trapezoids by row count (<= 4, 5-8, 9-16, ...), each laid out as (rows, trapezoids): the
     # trapezoid axis is the long, contiguous one numpy's loops run over.
@@ -246,12 +260,12 @@ def _raster_spans(
     for b in blocks:
         sel = np.flatnonzero(block == b) if len(blocks) > 1 else None       # None: all trapezoids
         R = _ROW_BLOCK << int(b)
-        k = np.arange(R)
+        k = np.arange(R, dtype=np.float64)
 
         def pick(v: np.ndarray) -> np.ndarray:
             return v if sel is None else v.take(sel)
 
-        row = (pick(trap_r0)[None, :] + k[:, None]).astype(np.float64)     # (R, T)
+        row = pick(trap_r0f)[None, :] + k[:, None]                          # (R, T) float64 pixel rows
         crossings = []
         for ya, dx, dy, xa in (P1, P2):
             xc = row - pick(ya)
@@ -272,14 +286,20 @@ def _raster_spans(
             xc += xa
             xl[0, extra] = np.minimum(xl[0].take(extra), xc)
             xr[0, extra] = np.maximum(xr[0].take(extra), xc)
-        c_start = np.clip(np.ceil(xl), 0, w)
-        c_end = np.clip(np.floor(xr), -1, w - 1)
-        count = np.where(k[:, None] < pick(trap_n)[None, :], c_end - c_start + 1, 0)  # rows past the end: padding
-        count = count.clip(0).astype(np.int64).ravel()
-        keep = np.flatnonzero(count > 0)
+        # Span [clip(ceil(xl), 0, w), clip(floor(xr), -1, w - 1)], in place; rows past the end are padding.
+        c_start = np.ceil(xl, out=xl)
+        np.maximum(c_start, 0, out=c_start)
+        np.minimum(c_start, w, out=c_start)
+        count = np.floor(xr, out=xr)
+        np.maximum(count, -1, out=count)
+        np.minimum(count, w - 1, out=count)
+        count -= c_start
+        count += 1
+        count *= k[:, None] < pick(trap_n)[None, :]
+        keep = np.flatnonzero(count.ravel() > 0)
         t_local = keep % row.shape[1]
         parts.append((trap_tri.take(t_local if sel is None else sel.take(t_local)), row.ravel().take(keep),
-                      c_start.ravel().take(keep), count.take(keep)))
+                      c_start.ravel().take(keep), count.ravel().take(keep).astype(np.int64)))
     tri, row, c_start, count = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
     if len(tri) == 0:
         return None
