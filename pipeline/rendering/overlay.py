@@ -37,6 +37,8 @@ from pipeline.rendering.gauges import GaugePainter, distance_colour
 from pipeline.types import InstrumentDistance, Status, uncalibrated_arms
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
+_CHANNEL = np.array([0, 256, 512], np.int32)
+"""Offsets of the B, G, R tables in a flat per-channel lookup table (``OverlayRenderer._outline_lut``)."""
 UNCALIBRATED_BGR = (0, 140, 255)
 """Colour of the UNCALIBRATED tag under a gauge whose distance rests on a missing calibration part."""
 UNCALIBRATED_TEXT = "UNCALIBRATED"
@@ -510,18 +512,21 @@ class OverlayRenderer:
         # uncovered (an erosion of the box sees beyond it only 0s or the image border: the box holds every
         # covered pixel). A few thousand pixels: darkened by table lookup on their own.
         inner = cv2.erode(m_roi, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        er, ec = np.nonzero(cv2.subtract(m_roi, inner))
-        on = blended[er, ec]                                                  # (E, 3)
-        roi[er, ec] = self._outline_lut(colour)[on, np.arange(3)]
+        edge = cv2.findNonZero(cv2.subtract(m_roi, inner))                    # (E, 1, 2) x, y in the box
+        if edge is None:
+            return
+        ex, ey = edge[:, 0, 0], edge[:, 0, 1]
+        on = blended.reshape(-1, 3).take(ey * blended.shape[1] + ex, axis=0)  # (E, 3)
+        image.reshape(-1, 3)[(ey + r0) * image.shape[1] + (ex + c0)] = self._outline_lut(colour).take(on + _CHANNEL)
 
     def _outline_lut(self, colour: tuple[int, int, int]) -> np.ndarray:
-        """(256, 3) uint8 per-channel table v -> uint8(float32(v) * 0.5 + float32(colour) * 0.35): the
-        outline's darkening, exact in float32 for every byte value."""
+        """(3 * 256,) uint8 per-channel table, channel c's value v at c * 256 + v -> uint8(float32(v) * 0.5 +
+        float32(colour[c]) * 0.35): the outline's darkening, exact in float32 for every byte value."""
         key = tuple(int(c) for c in colour)
         lut = self._luts.get(key)
         if lut is None:
             v = np.arange(256, dtype=np.float32)[:, None]
-            lut = (v * 0.5 + np.asarray(key, np.float32)[None, :] * 0.35).astype(np.uint8)
+            lut = (v * 0.5 + np.asarray(key, np.float32)[None, :] * 0.35).astype(np.uint8).T.ravel()
             self._luts[key] = lut
         return lut
 
