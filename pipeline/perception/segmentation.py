@@ -156,7 +156,7 @@ def postprocess_mask(mask: np.ndarray, *, erosion_px: int, min_object_px: int) -
     """The paper's mask refinement: erode the boundary, then drop small connected components.
 
     Args:
-        mask: (h, w) bool raw mask.
+        mask: (h, w) bool raw mask (another dtype: nonzero = vessel).
         erosion_px: disc radius of the erosion, px (0 = none). Pixels outside the image count as vessel, so
             the image border does not erode the mask.
         min_object_px: components (8-connected, after erosion) with fewer pixels are removed (0/1 = none).

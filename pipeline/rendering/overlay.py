@@ -372,6 +372,9 @@ class OverlayRenderer:
         T_lcam_ecm: (4, 4) hand-eye transform (ecm -> unrectified left camera).
         model: the pre-op model (None: never drawn; a "NO PRE-OP MODEL" banner shows).
         cfg: OverlayConfig.
+
+    Each eye draws through its own scratch images (allocated here), so the two eyes may be drawn at once on
+    two threads; one renderer must not draw two frames at once (the pipeline's finish stage is sequential).
     """
 
     def __init__(
