@@ -143,6 +143,22 @@ class _Spans:
         self.rows, self.cols = rows, cols      # inclusive pixel bounds of all fragments: (first, last)
 
 
+class RasterScratch:
+    """Buffers of the rasteriser for one image size, kept by a caller between frames (one per thread):
+    ``owner`` (h * w,) int32 pixel buffer (content irrelevant), ``iota`` / ``iota32`` (h * w,) 0, 1, 2, ...
+    (fragment numbers; None when ``iota`` is False, for a one-off call). Allocated once, they cost no page
+    faults per frame."""
+
+    __slots__ = ("size", "owner", "iota", "iota32")
+
+    def __init__(self, size: tuple[int, int], *, iota: bool = True) -> None:
+        w, h = size
+        self.size = (int(w), int(h))
+        self.owner = np.empty(h * w, np.int32)
+        self.iota = np.arange(h * w, dtype=np.int64) if iota else None
+        self.iota32 = self.iota.astype(np.int32) if iota else None
+
+
 _ROW_BLOCK = 4
 """Trapezoids are rasterised in blocks of equal row count (4, 8, 16, ... rows, padded): the row arithmetic is
 then plain 2-D broadcasting, with no per-row copies of per-trapezoid values."""
@@ -150,12 +166,12 @@ then plain 2-D broadcasting, with no per-row copies of per-trapezoid values."""
 
 def _raster_spans(
     uv: np.ndarray, depth: np.ndarray, faces: np.ndarray, size: tuple[int, int], *, near_m: float = 1e-3,
-    scratch: np.ndarray | None = None,
+    scratch: RasterScratch | None = None,
 ) -> _Spans | None:
     """``rasterize_fragments`` with the fragments' bounding box; None when no fragment is visible.
 
-    ``scratch``: a (height * width,) int32 buffer the caller keeps between calls (its content is irrelevant);
-    None allocates one (a fresh buffer costs its page faults on every call).
+    ``scratch``: buffers of this size the caller keeps between calls (``RasterScratch``); None allocates them
+    (fresh buffers cost their page faults on every call).
 
     The fragments are exactly those of the reference rasteriser this one replaced (kept as
     tests/rendering/reference_raster.py; the tests compare both): each row's span ends are the same crossings,
@@ -311,8 +327,11 @@ def _raster_spans(
     # Fragments: pixel = fragment number + (span's first pixel - span's first fragment number).
     m = int(count.sum())
     span_first = np.cumsum(count) - count
-    pix = np.arange(m, dtype=np.int64)
-    pix += np.repeat(pix_start - span_first, count)
+    if scratch is None or scratch.size != (w, h):
+        scratch = RasterScratch((w, h), iota=False)
+    iota = scratch.iota is not None and m <= h * w      # overlapping fronts can make more fragments than pixels
+    pix = np.repeat(pix_start - span_first, count)
+    pix += scratch.iota[:m] if iota else np.arange(m, dtype=np.int64)
     face_of_span = idx.take(tri).astype(np.int32)
     face = np.repeat(face_of_span, count)
     rows = (int(row_i.min()), int(row_i.max()))
@@ -320,8 +339,8 @@ def _raster_spans(
     # Pixels covered more than once: scatter fragment numbers, read them back; a pixel whose number differs
     # from one of its fragments' holds several. Front faces of a surface rarely overlap (none on the
     # simulator's vessel), so the z-buffer runs on that handful only.
-    owner = scratch if scratch is not None and scratch.shape == (h * w,) else np.empty(h * w, np.int32)
-    frag = np.arange(m, dtype=np.int32)
+    owner = scratch.owner
+    frag = scratch.iota32[:m] if iota else np.arange(m, dtype=np.int32)
     owner[pix] = frag
     lost = owner.take(pix) != frag
     if lost.any():
@@ -397,7 +416,7 @@ class OverlayRenderer:
         # Per-eye scratch images, allocated once (the eyes may be drawn on two threads at once): the
         # rasteriser's pixel buffer, the model's colour layer and its coverage mask.
         self._luts: dict[tuple[int, int, int], np.ndarray] = {}
-        self._scratch = {eye: (np.empty(h * w, np.int32), np.empty((h, w, 4), np.uint8), np.zeros((h, w), np.uint8))
+        self._scratch = {eye: (RasterScratch((w, h)), np.empty((h, w, 4), np.uint8), np.zeros((h, w), np.uint8))
                          for eye in ("left", "right")}
         gw = max(60, int(round(self.cfg.gauge_width_frac * self.size[0])))
         self._gauge_left = GaugePainter(gw, "L PSM2", self.cfg)
@@ -463,7 +482,7 @@ class OverlayRenderer:
         """The model's vertices (V, 3), face centroids (F, 3) and face normals (F, 3) rotated by R (3, 3)."""
         return self.model.vertices @ R.T, self._centroids @ R.T, self._normals @ R.T
 
-    def _face_spans(self, T_cam_preop: np.ndarray, scratch: np.ndarray | None = None,
+    def _face_spans(self, T_cam_preop: np.ndarray, scratch: RasterScratch | None = None,
                     rotated: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                     ) -> tuple[_Spans | None, np.ndarray, np.ndarray]:
         """The front faces' fragments (``_Spans``; ``face`` indexes the front faces), the front faces' model

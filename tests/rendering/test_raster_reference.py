@@ -9,7 +9,7 @@ import trimesh
 
 from pipeline.geometry.transforms import from_euler
 from pipeline.registration.preop import PreopModel
-from pipeline.rendering.overlay import model_colour, rasterize, rasterize_fragments
+from pipeline.rendering.overlay import RasterScratch, _raster_spans, model_colour, rasterize, rasterize_fragments
 
 from . import reference_raster as ref
 from .test_overlay import FAR, H, POSE, W, renderer
@@ -54,6 +54,23 @@ class TestAgainstReference:
         for k in range(50):
             pix, face = rasterize_fragments(*random_scene(rng, k), SIZE)
             assert len(np.unique(pix)) == len(pix) and face.dtype == np.int32
+
+    def test_kept_scratch_buffers_same_fragments(self):
+        # The renderer's path: buffers kept between calls, also when overlapping fronts make more fragments
+        # than the image has pixels (three triangles covering all of an 8 x 8 image).
+        rng = np.random.default_rng(9)
+        small = (8, 8)
+        scratch, scratch_small = RasterScratch(SIZE), RasterScratch(small)
+        cover = (np.array([[-1.0, -1.0], [30.0, -1.0], [-1.0, 30.0]] * 3), np.repeat([0.3, 0.2, 0.1], 3),
+                 np.arange(9).reshape(3, 3))
+        for k, (scene, size, buf) in enumerate([(random_scene(rng, k), SIZE, scratch) for k in range(40)]
+                                               + [(cover, small, scratch_small)]):
+            spans = _raster_spans(*scene, size, scratch=buf)
+            got = np.full(size[0] * size[1], -1, np.int32)
+            if spans is not None:
+                got[spans.pix] = spans.face
+            np.testing.assert_array_equal(got.reshape(size[1], size[0]), ref.face_image(*scene, size), err_msg=str(k))
+        assert set(got.tolist()) == {2}
 
     def test_hand_computed_triangle(self):
         # (0.5, 0.5), (4.5, 0.5), (0.5, 4.5): the pixel centres (u, v) with u, v >= 1 and u + v <= 5 (the
