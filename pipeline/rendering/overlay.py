@@ -16,8 +16,8 @@ eyes (rectified eyes differ by a translation).
 
 Cost on the simulator (7320 faces, ~3460 front-facing and ~30 400 pixels per eye, 640x360), CPU time of the
 whole rendering stage for both eyes incl. the gauges, measured interleaved with the former per-fragment code
-(scripts/render_seg_ab.py, 2026-12-18, the shared 2-core machine at load 6): 10.1 -> 7.7 ms, 0.76x (0.73x at
-load 14; docs/run.md, "Where the time goes"); the pixels are identical (tests/rendering/test_raster_reference.py
+(scripts/render_seg_ab.py, 2026-12-18, the shared 2-core machine at load 6.5): 10.7 -> 7.9 ms, 0.74x (0.73x
+at load 14; docs/run.md, "Where the time goes"); the pixels are identical (tests/rendering/test_raster_reference.py
 pins them to the former code).
 """
 
