@@ -5,10 +5,20 @@ Projection (paper Eq. 3-4, on the rectified pair the pipeline works in): a model
 by a pure x translation of the baseline b, at the same point shifted by ``-b`` along x in the right one
 (u_right = u_left - f b / z). Rectified images have no distortion, so the pinhole ``K`` is exact.
 
-The model is drawn as filled, flat-shaded triangles through a small vectorised z-buffer rasteriser (numpy:
-per-triangle bounding boxes expanded to pixel fragments, barycentric inside test, nearest 1/z per pixel),
-blended with ``cfg.alpha`` and coloured by the smaller of the two instruments' distances. Front-facing
-triangles only (the model's winding is made outward by ``PreopModel``).
+The model is drawn as filled, flat-shaded triangles through a small vectorised scan-line rasteriser (numpy:
+each triangle split at its middle vertex into two trapezoids, each row's span between two edge crossings,
+pixel centres on edges included; the nearest 1/z wins where front faces overlap), blended with ``cfg.alpha``
+and coloured by the smaller of the two instruments' distances, with a darker one-pixel outline. Front-facing
+triangles only (the model's winding is made outward by ``PreopModel``). The fragments only scatter their face
+colour and coverage into per-eye scratch images; the blend, the outline (coverage minus its 3x3 erosion) and
+the masked copies run in OpenCV on the model's bounding box. The rotated model is computed once for both
+eyes (rectified eyes differ by a translation).
+
+Cost on the simulator (7320 faces, ~3460 front-facing and ~30 400 pixels per eye, 640x360), CPU time of the
+whole rendering stage for both eyes incl. the gauges, measured interleaved with the former per-fragment code
+(scripts/render_seg_ab.py, 2026-12-18, the shared 2-core machine at load 6.5): 10.7 -> 7.9 ms, 0.74x (0.73x
+at load 14; docs/run.md, "Where the time goes"); the pixels are identical (tests/rendering/test_raster_reference.py
+pins them to the former code).
 """
 
 from __future__ import annotations
@@ -28,6 +38,8 @@ from pipeline.rendering.tool_overlay import ToolOverlay
 from pipeline.types import InstrumentDistance, Status, uncalibrated_arms
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
+_CHANNEL = np.array([0, 256, 512], np.int32)
+"""Offsets of the B, G, R tables in a flat per-channel lookup table (``OverlayRenderer._outline_lut``)."""
 UNCALIBRATED_BGR = (0, 140, 255)
 """Colour of the UNCALIBRATED tag under a gauge whose distance rests on a missing calibration part."""
 UNCALIBRATED_TEXT = "UNCALIBRATED"
@@ -108,21 +120,77 @@ def rasterize_fragments(
 
     Each triangle is cut into pixel rows; each row's covered span [ceil(x_left), floor(x_right)] comes from
     the row's crossings of the three edges, so only covered pixel centres become fragments. 1/z is affine in
-    screen space, so each fragment's 1/z is exact; the nearest fragment per pixel wins (np.maximum.at).
+    screen space, so each fragment's 1/z is exact; the nearest fragment per pixel wins.
 
     Args:
         uv: (V, 2) px, depth: (V,) m (camera z) of the vertices; faces: (F, 3) int (already culled as wanted).
         size: (width, height) px.
     Returns:
-        pix (M,) int64 flat pixel indices (v * width + u) and face (M,) int32 indices into ``faces``: the
-        nearest triangle covering each covered pixel centre (pixel centres at integer coordinates, edges
-        inclusive; a pixel appears more than once only where equally near triangles tie). Triangles with a
-        vertex nearer than ``near_m`` or with zero screen area are skipped.
+        pix (M,) int64 flat pixel indices (v * width + u), each at most once, and face (M,) int32 indices into
+        ``faces``: the nearest triangle covering each covered pixel centre (pixel centres at integer
+        coordinates, edges inclusive; where equally near triangles tie, the later one in ``faces``). Triangles
+        with a vertex nearer than ``near_m`` or with zero screen area are skipped.
+    """
+    spans = _raster_spans(uv, depth, faces, size, near_m=near_m)
+    if spans is None:
+        return np.empty(0, np.int64), np.empty(0, np.int32)
+    return spans.pix, spans.face
+
+
+class _Spans:
+    """The rasteriser's output, by row span and by fragment (see ``_raster_spans``)."""
+
+    __slots__ = ("pix", "face", "rows", "cols")
+
+    def __init__(self, pix: np.ndarray, face: np.ndarray, rows: tuple[int, int], cols: tuple[int, int]) -> None:
+        self.pix, self.face = pix, face
+        self.rows, self.cols = rows, cols      # inclusive pixel bounds of all fragments: (first, last)
+
+
+class RasterScratch:
+    """Buffers of the rasteriser for one image size, kept by a caller between frames (one per thread):
+    ``owner`` (h * w,) int32 pixel buffer (content irrelevant), ``iota`` / ``iota32`` (h * w,) 0, 1, 2, ...
+    (fragment numbers; None when ``iota`` is False, for a one-off call). Allocated once, they cost no page
+    faults per frame."""
+
+    __slots__ = ("size", "owner", "iota", "iota32")
+
+    def __init__(self, size: tuple[int, int], *, iota: bool = True) -> None:
+        w, h = size
+        self.size = (int(w), int(h))
+        self.owner = np.empty(h * w, np.int32)
+        self.iota = np.arange(h * w, dtype=np.int64) if iota else None
+        self.iota32 = self.iota.astype(np.int32) if iota else None
+
+
+_ROW_BLOCK = 4
+"""Trapezoids are rasterised in blocks of equal row count (4, 8, 16, ... rows, padded): the row arithmetic is
+then plain 2-D broadcasting, with no per-row copies of per-trapezoid values."""
+
+
+def _raster_spans(
+    uv: np.ndarray, depth: np.ndarray, faces: np.ndarray, size: tuple[int, int], *, near_m: float = 1e-3,
+    scratch: RasterScratch | None = None,
+) -> _Spans | None:
+    """``rasterize_fragments`` with the fragments' bounding box; None when no fragment is visible.
+
+    ``scratch``: buffers of this size the caller keeps between calls (``RasterScratch``); None allocates them
+    (fresh buffers cost their page faults on every call).
+
+    The fragments are exactly those of the reference rasteriser this one replaced (kept as
+    tests/rendering/reference_raster.py; the tests compare both): each row's span ends are the same crossings,
+    computed by the same floating-point operations, and the same 1/z decides which fragment is nearest. What
+    changed is the work: each triangle becomes two trapezoids (rows above its middle vertex, and the rest), so
+    a row computes two edge crossings instead of testing three edges with masked ufuncs; trapezoids are laid
+    out in (rows, trapezoids) blocks of 4, 8, 16, ... rows (2-D broadcasting, no per-row copies of
+    per-trapezoid values); spans become fragments with one ``np.repeat``; and the 1/z plane and the z-buffer
+    are computed only for pixels that more than one fragment covers (found by scattering fragment numbers into
+    ``scratch`` and reading them back), which front faces of a surface rarely share (none on the simulator).
+    Ties in 1/z go to the later triangle in ``faces``, as the reference's sequential scatter left them.
     """
     w, h = size
-    empty = (np.empty(0, np.int64), np.empty(0, np.int32))
     if len(faces) == 0:
-        return empty
+        return None
     faces = np.asarray(faces)
     # Per-vertex columns (x[k], y[k], z[k]: vertex k of every triangle) rather than (F, 3) arrays: gathers and
     # arithmetic on contiguous columns cost a fraction of the strided 2-D ones; same values.
@@ -144,12 +212,169 @@ def rasterize_fragments(
         )
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
-        return empty
-    x, y, z = ([c.take(idx) for c in cols] for cols in (x, y, z))
-    area = area.take(idx)
+        return None
     r0 = np.clip(ymin.take(idx), 0, h - 1).astype(np.int64)
     r1 = np.clip(ymax.take(idx), 0, h - 1).astype(np.int64)
-    # Plane of 1/z over the screen: iz(x, y) = A x + B y + C.
+    nrows = r1 - r0 + 1
+    has_rows = nrows > 0                         # a triangle between two pixel rows covers no pixel centre
+    if not has_rows.all():
+        idx, r0, nrows = idx[has_rows], r0[has_rows], nrows[has_rows]
+        if len(idx) == 0:
+            return None
+    x, y, z = ([c.take(idx) for c in cols] for cols in (x, y, z))
+    r1 = r0 + nrows - 1
+    # Each triangle as two trapezoids: the rows above its middle vertex (y < y_mid) and the rest. A row of
+    # the upper one crosses exactly the long edge (top -> bottom vertex) and the upper short edge, a row of
+    # the lower one the long edge and the lower short edge, and the row through the middle vertex, when it is
+    # a pixel row, the upper short edge as well; a horizontal edge is crossed by none. That is the set of
+    # edges whose y range holds the row, over which the span's ends are the min and max crossing, so no
+    # per-row test of all three edges is needed. Each crossing uses its edge's own orientation (i -> j of the
+    # face), ``(row - y_i) * (x_j - x_i) / (y_j - y_i) + x_i``, so every span is bit for bit what testing
+    # every edge gives (tests/rendering/reference_raster.py).
+    yy = np.stack(y)                                             # (3, T)
+    top = np.argmin(yy, axis=0)
+    bot = 2 - np.argmax(yy[::-1], axis=0)                        # the last maximum: top != bot unless flat
+    mid = 3 - top - bot
+    tt = np.arange(len(idx))
+    y_mid = yy.ravel().take(mid * len(idx) + tt)
+    # Edge k (vertex k -> k + 1) misses vertex k + 2: the edge missing vertex v is v + 1.
+    e_long, e_up, e_low = (mid + 1) % 3, (bot + 1) % 3, (top + 1) % 3
+    # Edge k runs from vertex k to vertex k + 1: (3, T) start y, dx, dy (1 where horizontal), start x.
+    xx = np.stack(x)
+    edx = np.stack([xx[1] - xx[0], xx[2] - xx[1], xx[0] - xx[2]])
+    edy = np.stack([yy[1] - yy[0], yy[2] - yy[1], yy[0] - yy[2]])
+    flat = edy == 0.0
+    n_tri = len(idx)
+    params = [v.ravel() for v in (yy, edx, np.where(flat, 1.0, edy), xx)]
+    flat = flat.ravel()
+
+    def edge_params(e: np.ndarray, t: np.ndarray) -> list[np.ndarray]:
+        """(ya, dx, dy, xa) of edge e[i] of triangle t[i]."""
+        at = e * n_tri + t
+        return [p.take(at) for p in params]
+
+    mid_row = np.ceil(y_mid).astype(np.int64)                    # first pixel row at or below y_mid
+    up_n = np.clip(np.minimum(r1, mid_row - 1) - r0 + 1, 0, None)
+    low_r0 = np.maximum(r0, mid_row)
+    low_n = np.clip(r1 - low_r0 + 1, 0, None)
+    # The lower short edge, when horizontal (y_mid = y_bot), is crossed by no row: the long edge stands in
+    # for it (a duplicate crossing changes neither min nor max).
+    e_low2 = np.where(flat.take(e_low * n_tri + tt), e_long, e_low)
+    # The row through the middle vertex also crosses the upper short edge (unless that edge is horizontal).
+    on_mid = (low_r0.astype(np.float64) == y_mid) & ~flat.take(e_up * n_tri + tt) & (low_n > 0)
+    n_up = n_tri
+    trap_tri = np.concatenate([tt, tt])
+    trap_r0 = np.concatenate([r0, low_r0])
+    trap_n = np.concatenate([up_n, low_n])
+    e1 = np.concatenate([e_long, e_long])
+    e2 = np.concatenate([e_up, e_low2])
+    live = np.flatnonzero(trap_n > 0)
+    trap_tri, trap_r0, trap_n, e1, e2 = (v.take(live) for v in (trap_tri, trap_r0, trap_n, e1, e2))
+    trap_mid = np.flatnonzero(on_mid.take(trap_tri) & (live >= n_up))   # lower trapezoids with that extra row
+    P1, P2 = edge_params(e1, trap_tri), edge_params(e2, trap_tri)
+    trap_r0f = trap_r0.astype(np.float64)
+
+    # Blocks of trapezoids by row count (<= 4, 5-8, 9-16, ...), each laid out as (rows, trapezoids): the
+    # trapezoid axis is the long, contiguous one numpy's loops run over.
+    block = np.maximum(np.ceil(np.log2(trap_n / _ROW_BLOCK)), 0).astype(np.int64)
+    blocks = np.flatnonzero(np.bincount(block))
+    parts = []                                   # per block: span tri, row, c_start, count
+    for b in blocks:
+        sel = np.flatnonzero(block == b) if len(blocks) > 1 else None       # None: all trapezoids
+        R = _ROW_BLOCK << int(b)
+        k = np.arange(R, dtype=np.float64)
+
+        def pick(v: np.ndarray) -> np.ndarray:
+            return v if sel is None else v.take(sel)
+
+        row = pick(trap_r0f)[None, :] + k[:, None]                          # (R, T) float64 pixel rows
+        crossings = []
+        for ya, dx, dy, xa in (P1, P2):
+            xc = row - pick(ya)
+            xc *= pick(dx)
+            xc /= pick(dy)
+            xc += pick(xa)
+            crossings.append(xc)
+        xl = np.minimum(crossings[0], crossings[1])
+        xr = np.maximum(crossings[0], crossings[1], out=crossings[1])
+        extra = trap_mid if sel is None else np.flatnonzero(np.isin(sel, trap_mid))
+        if len(extra):
+            g = extra if sel is None else sel.take(extra)
+            tri_e = trap_tri.take(g)
+            ya, dx, dy, xa = edge_params(e_up.take(tri_e), tri_e)
+            xc = row[0].take(extra) - ya
+            xc *= dx
+            xc /= dy
+            xc += xa
+            xl[0, extra] = np.minimum(xl[0].take(extra), xc)
+            xr[0, extra] = np.maximum(xr[0].take(extra), xc)
+        # Span [clip(ceil(xl), 0, w), clip(floor(xr), -1, w - 1)], in place; rows past the end are padding.
+        c_start = np.ceil(xl, out=xl)
+        np.maximum(c_start, 0, out=c_start)
+        np.minimum(c_start, w, out=c_start)
+        count = np.floor(xr, out=xr)
+        np.maximum(count, -1, out=count)
+        np.minimum(count, w - 1, out=count)
+        count -= c_start
+        count += 1
+        count *= k[:, None] < pick(trap_n)[None, :]
+        keep = np.flatnonzero(count.ravel() > 0)
+        t_local = keep % row.shape[1]
+        parts.append((trap_tri.take(t_local if sel is None else sel.take(t_local)), row.ravel().take(keep),
+                      c_start.ravel().take(keep), count.ravel().take(keep).astype(np.int64)))
+    tri, row, c_start, count = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
+    if len(tri) == 0:
+        return None
+    row_i = row.astype(np.int64)
+    col_i = c_start.astype(np.int64)
+    pix_start = row_i * w + col_i
+    # Fragments: pixel = fragment number + (span's first pixel - span's first fragment number).
+    m = int(count.sum())
+    span_first = np.cumsum(count) - count
+    if scratch is None or scratch.size != (w, h):
+        scratch = RasterScratch((w, h), iota=False)
+    iota = scratch.iota is not None and m <= h * w      # overlapping fronts can make more fragments than pixels
+    pix = np.repeat(pix_start - span_first, count)
+    pix += scratch.iota[:m] if iota else np.arange(m, dtype=np.int64)
+    face_of_span = idx.take(tri).astype(np.int32)
+    face = np.repeat(face_of_span, count)
+    rows = (int(row_i.min()), int(row_i.max()))
+    cols = (int(col_i.min()), int((col_i + count - 1).max()))
+    # Pixels covered more than once: scatter fragment numbers, read them back; a pixel whose number differs
+    # from one of its fragments' holds several. Front faces of a surface rarely overlap (none on the
+    # simulator's vessel), so the z-buffer runs on that handful only.
+    owner = scratch.owner
+    frag = scratch.iota32[:m] if iota else np.arange(m, dtype=np.int32)
+    owner[pix] = frag
+    lost = owner.take(pix) != frag
+    if lost.any():
+        flag = np.zeros(h * w, bool)
+        flag[pix[lost]] = True
+        multi = np.flatnonzero(flag.take(pix))
+        span = np.repeat(np.arange(len(tri)), count).take(multi)
+        off = multi - span_first.take(span)
+        A, B, C = _inverse_depth_plane(*([c.take(tri.take(span)) for c in vc] for vc in (x, y, z)))
+        slope = A
+        iz_start = slope * c_start.take(span) + B * row.take(span) + C
+        m_pix, m_iz, m_face = pix.take(multi), iz_start + slope * off, face.take(multi)
+        zbuf = np.zeros(h * w)
+        np.maximum.at(zbuf, m_pix, m_iz)
+        near = m_iz >= zbuf.take(m_pix)
+        # Equally near: the later triangle in ``faces`` wins (the one a sequential draw would leave on top).
+        fbuf = np.full(h * w, -1, np.int64)
+        np.maximum.at(fbuf, m_pix[near], m_face[near])
+        lose = multi[~(near & (m_face == fbuf.take(m_pix)))]
+        keep_f = np.ones(m, bool)
+        keep_f[lose] = False
+        pix, face = pix[keep_f], face[keep_f]
+    return _Spans(pix, face, rows, cols)
+
+
+def _inverse_depth_plane(x: list[np.ndarray], y: list[np.ndarray], z: list[np.ndarray]
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane of 1/z over the screen, iz(u, v) = A u + B v + C, of triangles given by vertex columns (3 x (T,)
+    px, px, m): exact, since 1/z is affine in screen space under a pinhole projection."""
+    area = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
     iz = [1.0 / c for c in z]
     inv = 1.0 / area
     a0, b0 = (y[1] - y[2]) * inv, (x[2] - x[1]) * inv
@@ -159,57 +384,7 @@ def rasterize_fragments(
     A = a0 * iz[0] + a1 * iz[1] - (a0 + a1) * iz[2]
     B = b0 * iz[0] + b1 * iz[1] - (b0 + b1) * iz[2]
     C = c0 * iz[0] + c1 * iz[1] + (1.0 - c0 - c1) * iz[2]
-
-    # (triangle, row) pairs. Per-pair copies of per-triangle values come from np.repeat (a sequential copy)
-    # rather than fancy indexing with the pair's triangle index: same values, a fraction of the time.
-    nrows = r1 - r0 + 1
-    n_pairs = int(nrows.sum())
-    first = np.cumsum(nrows) - nrows                              # each triangle's first pair
-    row = (np.repeat(r0 - first, nrows) + np.arange(n_pairs)).astype(np.float64)
-    xl = np.full(n_pairs, np.inf)
-    xr = np.full(n_pairs, -np.inf)
-    for i, j in ((0, 1), (1, 2), (2, 0)):
-        # Edge i -> j; a row crosses it when it lies between the ends' y (a horizontal edge never counts).
-        ya, yb, xa, xb = y[i], y[j], x[i], x[j]
-        lo = np.repeat(np.where(yb != ya, np.minimum(ya, yb), np.inf), nrows)
-        hi = np.repeat(np.maximum(ya, yb), nrows)
-        hit = (row >= lo) & (row <= hi)
-        dy = yb - ya
-        xc = row - np.repeat(ya, nrows)
-        xc *= np.repeat(xb - xa, nrows)
-        xc /= np.repeat(np.where(dy != 0.0, dy, 1.0), nrows)
-        xc += np.repeat(xa, nrows)
-        np.minimum(xl, xc, out=xl, where=hit)
-        np.maximum(xr, xc, out=xr, where=hit)
-    with np.errstate(invalid="ignore"):
-        c_start = np.clip(np.ceil(xl), 0, w)
-        c_end = np.clip(np.floor(xr), -1, w - 1)
-    count = np.where(np.isfinite(xl) & np.isfinite(xr), c_end - c_start + 1, 0).clip(0).astype(np.int64)
-    tri = np.repeat(np.arange(len(idx)), nrows)
-    keep = count > 0
-    tri, row, c_start, count = tri[keep], row[keep], c_start[keep], count[keep]
-    if len(tri) == 0:
-        return empty
-    pix_start = row.astype(np.int64) * w + c_start.astype(np.int64)
-    slope = A.take(tri)
-    iz_start = slope * c_start + B.take(tri) * row + C.take(tri)
-    # Fragments.
-    m = int(count.sum())
-    span_first = np.cumsum(count) - count
-    off = np.arange(m) - np.repeat(span_first, count)
-    pix = np.repeat(pix_start, count) + off
-    izf = np.repeat(iz_start, count) + np.repeat(slope, count) * off
-    # Z-buffer: most pixels hold one fragment (front faces of a surface rarely overlap); only pixels covered
-    # more than once need the (slower) unbuffered maximum.
-    hits = np.bincount(pix, minlength=h * w)
-    multi = hits[pix] > 1
-    win = ~multi
-    if multi.any():
-        m_pix, m_iz = pix[multi], izf[multi]
-        zbuf = np.zeros(h * w)
-        np.maximum.at(zbuf, m_pix, m_iz)
-        win[multi] = m_iz >= zbuf[m_pix]
-    return pix[win], idx[np.repeat(tri, count)[win]].astype(np.int32)
+    return A, B, C
 
 
 class OverlayRenderer:
@@ -220,6 +395,9 @@ class OverlayRenderer:
         T_lcam_ecm: (4, 4) hand-eye transform (ecm -> unrectified left camera).
         model: the pre-op model (None: never drawn; a "NO PRE-OP MODEL" banner shows).
         cfg: OverlayConfig.
+
+    Each eye draws through its own scratch images (allocated here), so the two eyes may be drawn at once on
+    two threads; one renderer must not draw two frames at once (the pipeline's finish stage is sequential).
     """
 
     def __init__(
@@ -238,6 +416,12 @@ class OverlayRenderer:
             nn = np.linalg.norm(n, axis=1, keepdims=True)
             self._normals = np.divide(n, nn, out=np.zeros_like(n), where=nn > 0)
             self._centroids = tri.mean(axis=1)
+        w, h = self.size
+        # Per-eye scratch images, allocated once (the eyes may be drawn on two threads at once): the
+        # rasteriser's pixel buffer, the model's colour layer and its coverage mask.
+        self._luts: dict[tuple[int, int, int], np.ndarray] = {}
+        self._scratch = {eye: (RasterScratch((w, h)), np.empty((h, w, 4), np.uint8), np.zeros((h, w), np.uint8))
+                         for eye in ("left", "right")}
         gw = max(60, int(round(self.cfg.gauge_width_frac * self.size[0])))
         self._gauge_left = GaugePainter(gw, "L PSM2", self.cfg)
         self._gauge_right = GaugePainter(gw, "R PSM1", self.cfg)
@@ -296,53 +480,84 @@ class OverlayRenderer:
 
     def _fragments(self, T_cam_preop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Visible model fragments in one camera: flat pixel indices, model face indices, per-fragment shade."""
-        pix, face, shade, local = self._face_fragments(T_cam_preop)
-        return pix, face, shade[local]
+        spans, front, shade = self._face_spans(T_cam_preop)
+        if spans is None:
+            return np.empty(0, np.int64), np.empty(0, np.int32), np.empty(0)
+        return spans.pix, front[spans.face].astype(np.int32), shade[spans.face]
 
-    def _face_fragments(self, T_cam_preop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Fragments with the shade per front face: pix (M,), face (M,), shade (Ff,) of the front faces and each
-        fragment's index into them (M,)."""
+    def _rotated(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The model's vertices (V, 3), face centroids (F, 3) and face normals (F, 3) rotated by R (3, 3)."""
+        return self.model.vertices @ R.T, self._centroids @ R.T, self._normals @ R.T
+
+    def _face_spans(self, T_cam_preop: np.ndarray, scratch: RasterScratch | None = None,
+                    rotated: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                    ) -> tuple[_Spans | None, np.ndarray, np.ndarray]:
+        """The front faces' fragments (``_Spans``; ``face`` indexes the front faces), the front faces' model
+        indices (Ff,) and their shade (Ff,). ``rotated``: ``_rotated`` of this pose's rotation, when known."""
         R, t = T_cam_preop[:3, :3], T_cam_preop[:3, 3]
-        verts = self.model.vertices @ R.T + t
-        cents = self._centroids @ R.T + t
-        facing = np.einsum("ij,ij->i", self._normals @ R.T, cents)   # < 0: the face looks at the camera
+        v_rot, c_rot, n_rot = rotated if rotated is not None else self._rotated(R)
+        verts = v_rot + t
+        cents = c_rot + t
+        facing = np.einsum("ij,ij->i", n_rot, cents)                # < 0: the face looks at the camera
         front = np.flatnonzero(facing < 0)
         z = verts[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             zs = np.where(z > 0, z, np.nan)
             uv = np.stack([self.K[0, 0] * verts[:, 0] / zs + self.K[0, 1] * verts[:, 1] / zs + self.K[0, 2],
                            self.K[1, 1] * verts[:, 1] / zs + self.K[1, 2]], axis=1)
-        pix, local = rasterize_fragments(uv, z, self.model.faces[front], self.size)
-        face = front[local].astype(np.int32)
+        spans = _raster_spans(uv, z, self.model.faces[front], self.size, scratch=scratch)
         cf = cents[front]
         dist = np.sqrt(np.einsum("ij,ij->i", cf, cf))
         cos = np.clip(-facing[front] / np.where(dist > 0, dist, 1.0), 0.0, 1.0)
-        return pix, face, 0.3 + 0.7 * cos, local                    # head-light Lambert + ambient, per face
+        return spans, front, 0.3 + 0.7 * cos                        # head-light Lambert + ambient, per face
 
-    def _draw_model(self, image: np.ndarray, T_cam_preop: np.ndarray, colour: tuple[int, int, int]) -> None:
-        pix, _, shade, local = self._face_fragments(T_cam_preop)
-        if len(pix) == 0:
+    def _draw_model(self, image: np.ndarray, T_cam_preop: np.ndarray, colour: tuple[int, int, int],
+                    eye: str = "left", rotated: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+        """Blend the model into ``image`` (h, w, 3) uint8 BGR, in place, with a darker outline.
+
+        Per pixel the same arithmetic as a per-fragment blend: ``addWeighted(under, 1 - alpha, colour_face,
+        1, 0)`` with ``colour_face = uint8(colour * shade * alpha + 0.5)``, and on the outline (covered pixels
+        with an uncovered 8-neighbour or the image border) ``uint8(float32(blended) * 0.5 + colour * 0.35)``.
+        It runs in OpenCV on the fragments' bounding box: the fragments only scatter their face colour into a
+        colour layer and 255 into a coverage mask; blend, outline (erosion) and the masked copies are C loops.
+        """
+        owner, layer, mask = self._scratch[eye]
+        spans, _, shade = self._face_spans(T_cam_preop, owner, rotated)
+        if spans is None:
             return
-        w = self.size[0]
         a = float(self.cfg.alpha)
-        # Pixels as 3-byte records: gathering and scattering whole BGR pixels by flat index costs a third of
-        # the (M, 3) fancy indexing; the colour is computed per face (F) and gathered, not per fragment (M).
-        px = image.reshape(-1).view(np.dtype((np.void, 3)))
         base = np.asarray(colour, np.float32)
-        col = (base[None, :] * (shade.astype(np.float32) * a)[:, None] + 0.5).astype(np.uint8)  # (F, 3)
-        under = px.take(pix).view(np.uint8).reshape(-1, 3)
-        blended = cv2.addWeighted(under, 1.0 - a, col.take(local, axis=0), 1.0, 0.0)
-        px[pix] = np.ascontiguousarray(blended).reshape(-1).view(px.dtype)
-        # A thin darker outline (mask minus its erosion, on the model's bounding box only).
-        rows, cols = np.divmod(pix, w)
-        r0, c0 = rows.min() - 1, cols.min() - 1
-        mask = np.zeros((rows.max() - r0 + 2, cols.max() - c0 + 2), np.uint8)
-        mask[rows - r0, cols - c0] = 1
-        edge = mask > cv2.erode(mask, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-        er, ec = np.nonzero(edge)
-        e = (er + r0) * w + (ec + c0)
-        on = px.take(e).view(np.uint8).reshape(-1, 3)
-        px[e] = (on.astype(np.float32) * 0.5 + base * 0.35).astype(np.uint8).reshape(-1).view(px.dtype)
+        col = np.zeros((len(shade), 4), np.uint8)          # BGR + a pad byte: one uint32 per pixel to scatter
+        col[:, :3] = (base[None, :] * (shade.astype(np.float32) * a)[:, None] + 0.5).astype(np.uint8)
+        (r0, r1), (c0, c1) = spans.rows, spans.cols
+        box = (slice(r0, r1 + 1), slice(c0, c1 + 1))
+        mask[box] = 0
+        mask.reshape(-1)[spans.pix] = 255
+        layer.reshape(-1).view(np.uint32)[spans.pix] = col.reshape(-1).view(np.uint32).take(spans.face)
+        roi, m_roi = image[box], mask[box]
+        blended = cv2.addWeighted(roi, 1.0 - a, cv2.cvtColor(layer[box], cv2.COLOR_BGRA2BGR), 1.0, 0.0)
+        cv2.copyTo(blended, m_roi, roi)
+        # The outline: covered pixels minus the covered pixels' 3x3 erosion; outside the image counts as
+        # uncovered (an erosion of the box sees beyond it only 0s or the image border: the box holds every
+        # covered pixel). A few thousand pixels: darkened by table lookup on their own.
+        inner = cv2.erode(m_roi, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        edge = cv2.findNonZero(cv2.subtract(m_roi, inner))                    # (E, 1, 2) x, y in the box
+        if edge is None:
+            return
+        ex, ey = edge[:, 0, 0], edge[:, 0, 1]
+        on = blended.reshape(-1, 3).take(ey * blended.shape[1] + ex, axis=0)  # (E, 3)
+        image.reshape(-1, 3)[(ey + r0) * image.shape[1] + (ex + c0)] = self._outline_lut(colour).take(on + _CHANNEL)
+
+    def _outline_lut(self, colour: tuple[int, int, int]) -> np.ndarray:
+        """(3 * 256,) uint8 per-channel table, channel c's value v at c * 256 + v -> uint8(float32(v) * 0.5 +
+        float32(colour[c]) * 0.35): the outline's darkening, exact in float32 for every byte value."""
+        key = tuple(int(c) for c in colour)
+        lut = self._luts.get(key)
+        if lut is None:
+            v = np.arange(256, dtype=np.float32)[:, None]
+            lut = (v * 0.5 + np.asarray(key, np.float32)[None, :] * 0.35).astype(np.uint8).T.ravel()
+            self._luts[key] = lut
+        return lut
 
     # ------------------------------------------------------------------ banners
     def _banner(self, image: np.ndarray, text: str, *, y_frac: float, colour: tuple[int, int, int], big: bool) -> None:
@@ -412,10 +627,17 @@ class OverlayRenderer:
 
         draw_model = show_model and self.model is not None and pose_ok
         colour = model_colour(psm1, psm2, self.cfg, stale=stale) if draw_model else None
+        poses = rotated = None
+        if draw_model:
+            poses = {eye: self.T_rect_preop(T_ecm_preop, eye) for eye in ("left", "right")}
+            # Rectified eyes differ by a translation only: where the two rotations are the same numbers, the
+            # rotated model is computed once (the same values each eye would compute).
+            if np.array_equal(poses["left"][:3, :3], poses["right"][:3, :3]):
+                rotated = self._rotated(poses["left"][:3, :3])
 
         def draw_eye(img: np.ndarray, eye: str) -> np.ndarray:
             if draw_model:
-                self._draw_model(img, self.T_rect_preop(T_ecm_preop, eye), colour)
+                self._draw_model(img, poses[eye], colour, eye, rotated)
             if tools is not None and self.cfg.tools and not stale:  # the instrument models (issue 20)
                 self.tool_overlay.draw(img, eye, tools, (psm1, psm2), status)
             if show_gauges:
