@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import gc
 import logging
 import math
 import threading
@@ -46,6 +47,25 @@ from server.console.wire import STREAMS, calibration_json, finite
 from server.sessions import SessionManager
 
 log = logging.getLogger("safear.engine")
+
+
+def _settle_heap() -> None:
+    """Move everything alive into the garbage collector's permanent generation, once per process.
+
+    The console's heap holds ~500 000 long-lived objects once started (torch, Open3D, FastAPI, the pipeline's
+    models); a full (generation 2) collection walks them all with the GIL held, and no frame is presented or
+    sent meanwhile (measured in ``safear serve``: 8 full collections in its first 7.6 s, p50 125 ms, max 290 ms;
+    one more in a running console, due when the long-lived heap has grown by a quarter, would show as ~0.3 s of
+    NO DATA). Frozen objects are skipped by later collections (reference counting still frees them). Done
+    once, at the first pipeline's adoption and without a collection first (that would itself stall 150 ms and
+    more); a later source switch does not freeze again, so the old pipeline's cycles stay collectable."""
+    global _HEAP_SETTLED
+    if not _HEAP_SETTLED:
+        gc.freeze()
+        _HEAP_SETTLED = True
+
+
+_HEAP_SETTLED = False
 
 
 class LoopStopped(RuntimeError):
@@ -697,6 +717,7 @@ class PerceptionLoop:
             self._notify_context(fn, self._context)
         if old is not None:
             self.sessions.log_event("source", {"spec": spec})
+        _settle_heap()
         fut.set_result(spec)
 
     def _notify_context(self, fn: Callable[[LoopContext], None], ctx: LoopContext) -> None:
