@@ -143,14 +143,8 @@ class Finisher:
 
     def drain(self, timeout: float = 5.0) -> bool:
         """Wait until no job is queued or running; False on timeout."""
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while self._job is not None or self._busy_since is not None:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._cv.wait(min(remaining, 0.1))
-        return True
+        with self._cv:  # the worker notifies when a job ends
+            return self._cv.wait_for(lambda: self._job is None and self._busy_since is None, timeout)
 
     def stop(self, timeout: float = 5.0) -> None:
         """Finish the queued job, then end the thread."""

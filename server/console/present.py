@@ -126,14 +126,8 @@ class Perceiver:
         return (len(times) - 1) / max(now - times[0], 1e-6) if now - times[-1] < 1.0 else 0.0
 
     def drain(self, timeout: float = 5.0) -> bool:
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while self._job is not None or self._busy:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._cv.wait(min(remaining, 0.1))
-        return True
+        with self._cv:  # the worker notifies when a job ends
+            return self._cv.wait_for(lambda: self._job is None and not self._busy, timeout)
 
     def stop(self, timeout: float = 5.0) -> None:
         with self._cv:
