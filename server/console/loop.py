@@ -449,6 +449,11 @@ class PerceptionLoop:
         self._counters = _Counters()
         self._dropped_before = 0
         self.latest: FramePacket | None = None
+        self.latest_perceived: FramePacket | None = None
+        """The newest packet whose frame was itself perceived (its result carries the vessel mask, disparity and
+        depth of that very frame): every packet with every stage, one in a few when presenting every frame
+        (``Pipeline.present`` attaches the per-pixel maps only to the frame they were computed from). What the
+        label tool captures, so that the image and the segmenter's mask belong together."""
         self._thread: threading.Thread | None = None
         self.initial_open: concurrent.futures.Future | None = None
         self.started_wall_s = time.time()
@@ -705,6 +710,7 @@ class PerceptionLoop:
             self._counters.source_errors += old.errors
             old.stop()
         self._clock.reset()
+        self.latest_perceived = None  # the label tool must not capture the old source's frame
         self._source, self._pipe, self._spec = source, pipe, spec
         iterator, first = probe if probe is not None else (None, None)
         self._feed = _FrameFeed(
@@ -831,6 +837,8 @@ class PerceptionLoop:
         if timing is not None:
             timing.published = time.time()
         self.latest = packet
+        if result.vessel_mask is not None:
+            self.latest_perceived = packet
         c = self._counters
         c.frames += 1
         c.recent.append(packet.published_wall_s)

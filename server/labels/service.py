@@ -124,6 +124,8 @@ class LabelService:
         ident = (source, int(getattr(result, "seq", 0)))
         if ident in self._pool_seen:
             return
+        if getattr(result, "vessel_mask", None) is None and getattr(result, "perception_seq", None) not in (None, ident[1]):
+            return  # presented against an earlier frame's perception: no mask of its own to offer as a prior
         limit = max(1, int(self.settings.pool_frames))
         now = time.monotonic()
         if len(self.pool) >= limit and now - self._pool_weighed_s < float(self.settings.pool_every_s):
@@ -158,7 +160,13 @@ class LabelService:
         return cap
 
     def capture_latest(self) -> Capture:
+        # The newest frame that carries its own segmenter mask when there is one from the last second (presenting
+        # every frame, most frames carry none, and a capture must not pair one frame's image with another's
+        # mask), else the newest frame.
         latest = getattr(self.loop, "latest", None)
+        perceived = getattr(self.loop, "latest_perceived", None)
+        if perceived is not None and latest is not None and latest.capture_wall_s - perceived.capture_wall_s <= 1.0:
+            latest = perceived
         if latest is None:
             raise LookupError("no frame yet: the source has delivered nothing")
         cap = _capture_from(latest.result, getattr(self.loop, "source_spec", None), latest.capture_wall_s)

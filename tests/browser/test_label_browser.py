@@ -258,8 +258,14 @@ def test_label_page_tools_undo_redo_and_shortcuts(browser, console_cfg, browser_
             page.mouse.click(left + x * sx, top + y * sy)
         page.keyboard.press("Enter")
         assert abs(page.evaluate(count) - erased - 100 * 100) < 600
+        assert page.evaluate("safearLabel.state.capture.has_prior"), cap  # the capture carries its own mask
+        before = page.evaluate(count)
         page.keyboard.press("m")  # the live segmenter's mask replaces it (undoable)
-        wait_js(page, f"{count} !== {page.evaluate(count)}")
+        try:
+            wait_js(page, f"{count} !== {before}", timeout_s=30)
+        except AssertionError as exc:  # say what the page said (e.g. "no segmenter mask for this frame")
+            said = page.evaluate("document.querySelector('#msg').textContent")
+            raise AssertionError(f"{exc}; page: {said!r}, errors {page.evaluate('safearLabel.stats.errors')}") from None
         page.evaluate("document.querySelector('#clear').click()")
         assert page.evaluate(count) == 0
         truth = vessel_truth(cap["frame_id"])

@@ -13,6 +13,8 @@ from server.labels.service import LabelService
 
 class _Loop:
     source_spec = "fake:test"
+    latest = None
+    latest_perceived = None
 
 
 def _frame(seq: int, value: int) -> SimpleNamespace:
@@ -54,4 +56,34 @@ def test_pool_every_zero_weighs_every_frame(tmp_path):
     for seq, value in enumerate((0, 1, 200, 201)):
         svc._observe(_frame(seq, value))
     assert len(svc.pool) == 2 and {c.frame_id for c in svc.pool} != {0, 1}
+    svc.close()
+
+
+def _packet(seq: int, wall_s: float, *, mask: bool, perception_seq: int | None = None) -> SimpleNamespace:
+    res = _frame(seq, seq)
+    res.vessel_mask = np.ones(res.plain_left.shape[:2], bool) if mask else None
+    res.perception_seq = seq if perception_seq is None else perception_seq
+    return SimpleNamespace(result=res, capture_wall_s=wall_s)
+
+
+def test_capture_takes_the_newest_frame_with_its_own_mask(tmp_path):
+    """Presenting every frame (``[server] present = "every_frame"``), most frames carry no mask of their own: the
+    capture must pair an image with the segmenter's mask of that same frame."""
+    svc = _service(tmp_path, pool_frames=4, every_s=0.5)
+    svc.loop.latest = _packet(10, 100.3, mask=False, perception_seq=8)
+    svc.loop.latest_perceived = _packet(8, 100.23, mask=True)
+    cap = svc.capture_latest()
+    assert cap.frame_id == 8 and cap.prior is not None and cap.prior.all()
+    svc.loop.latest_perceived = _packet(8, 98.0, mask=True)  # perception stalled for 2 s: the newest frame
+    cap = svc.capture_latest()
+    assert cap.frame_id == 10 and cap.prior is None
+    svc.close()
+
+
+def test_pool_skips_frames_presented_against_another_frames_perception(tmp_path):
+    svc = _service(tmp_path, pool_frames=4, every_s=0.0)
+    svc._observe(_packet(1, 0.0, mask=False, perception_seq=0).result)  # presented with frame 0's perception
+    svc._observe(_packet(2, 0.0, mask=True).result)                      # perceived itself
+    svc._observe(_packet(3, 0.0, mask=False).result)                     # perceived, the segmenter found nothing
+    assert [c.frame_id for c in svc.pool] == [2, 3]
     svc.close()
