@@ -420,6 +420,8 @@ class OverlayRenderer:
         # Per-eye scratch images, allocated once (the eyes may be drawn on two threads at once): the
         # rasteriser's pixel buffer, the model's colour layer and its coverage mask.
         self._luts: dict[tuple[int, int, int], np.ndarray] = {}
+        self._spans_cache: dict[str, tuple[bytes, _Spans | None, np.ndarray]] = {}
+        """Per eye: (pose bytes, fragments, shade) of the last model drawn (``_draw_model``)."""
         self._scratch = {eye: (RasterScratch((w, h)), np.empty((h, w, 4), np.uint8), np.zeros((h, w), np.uint8))
                          for eye in ("left", "right")}
         gw = max(60, int(round(self.cfg.gauge_width_frac * self.size[0])))
@@ -522,7 +524,17 @@ class OverlayRenderer:
         colour layer and 255 into a coverage mask; blend, outline (erosion) and the masked copies are C loops.
         """
         owner, layer, mask = self._scratch[eye]
-        spans, _, shade = self._face_spans(T_cam_preop, owner, rotated)
+        # The fragments depend on the pose alone. ``safear serve`` presents every camera frame against the newest
+        # perception's registration, so consecutive frames often share a pose (measured: 1 in 4-5 frames on this
+        # CPU); they reuse the last rasterisation of that eye (4.7 of the presenter's 12 ms a frame, both eyes).
+        key = np.ascontiguousarray(T_cam_preop, np.float64).tobytes()
+        cached = self._spans_cache.get(eye)
+        if cached is not None and cached[0] == key:
+            spans, shade = cached[1], cached[2]
+        else:
+            self._spans_cache.pop(eye, None)
+            spans, _, shade = self._face_spans(T_cam_preop, owner, rotated)
+            self._spans_cache[eye] = (key, spans, shade)
         if spans is None:
             return
         a = float(self.cfg.alpha)

@@ -84,13 +84,17 @@ frames come whether or not anyone is ready); "demand" reads the next frame only 
 has taken the previous one, so the next frame is rendered or read while the current one is processed and
 nothing is produced to be thrown away (the simulator, datasets, bags: frames made on request, kept
 current by the source's own real-time pacing); "auto": "latest" for a source with ``num_frames`` None
-(live), else "demand"."""
+(live) and for a recording replayed as a camera in a child process (``ProcessSource(latest=True)``: each
+request is answered with the child's newest frame, so reading continuously keeps the newest frame, already
+received, ready for the pipeline; measured on a 30 fps bag: source leg p50 15-16 -> 9-12 ms), else "demand"."""
 
 
 def resolve_feed_mode(mode: FeedMode, source: Any) -> Literal["latest", "demand"]:
     if mode != "auto":
         return mode
-    return "latest" if getattr(source, "num_frames", None) is None else "demand"
+    if getattr(source, "latest", False) is True or getattr(source, "num_frames", None) is None:
+        return "latest"
+    return "demand"
 
 
 class _FrameFeed:

@@ -9,6 +9,7 @@ import trimesh
 
 from pipeline.geometry.transforms import from_euler
 from pipeline.registration.preop import PreopModel
+from pipeline.types import InstrumentDistance
 from pipeline.rendering.overlay import RasterScratch, _raster_spans, model_colour, rasterize, rasterize_fragments
 
 from . import reference_raster as ref
@@ -122,3 +123,26 @@ class TestModelPixels:
             assert diff.max() == 0, f"{eye}: {np.count_nonzero(diff.max(axis=2))} pixels differ, max {diff.max()}"
             drawn += np.count_nonzero((expected != img).any(axis=2))
         assert drawn > 1000
+
+
+def test_a_repeated_pose_reuses_its_fragments_with_the_same_pixels(monkeypatch):
+    # ``safear serve`` presents every frame against the newest registration: consecutive frames share a pose.
+    # The renderer keeps each eye's last fragments; a repeated pose draws the same pixels without rasterising,
+    # another pose (or a colour change) draws what a fresh renderer draws.
+    model = fine_tube()
+    r = renderer(model)
+    calls = []
+    real = r._face_spans
+    monkeypatch.setattr(r, "_face_spans", lambda *a, **k: calls.append(1) or real(*a, **k))
+    other = from_euler([30.0, 0.0, 10.0], [0.0, 0.0, 0.08])
+    img = np.random.default_rng(4).integers(0, 256, (H, W, 3), dtype=np.uint8)
+    near = model_colour(InstrumentDistance(distance_m=0.002), FAR, r.cfg)
+    for i, (pose, colour) in enumerate([(POSE, model_colour(FAR, FAR, r.cfg)), (POSE, near), (other, near), (POSE, near)]):
+        for eye in ("left", "right"):
+            T = r.T_rect_preop(pose, eye)
+            got, expected = img.copy(), img.copy()
+            r._draw_model(got, T, colour, eye)
+            renderer(model)._draw_model(expected, T, colour, eye)
+            np.testing.assert_array_equal(got, expected, err_msg=f"draw {i} {eye}")
+            assert (got != img).any()
+    assert len(calls) == 6  # draw 1 repeats draw 0's pose in both eyes: rasterised 3 times x 2 eyes, not 4 x 2

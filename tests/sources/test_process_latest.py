@@ -53,3 +53,21 @@ def test_without_latest_a_recording_stays_in_process(cfg, tmp_path):
     spec = f"frames:{_recording(tmp_path / 'rec')}"
     src = open_source_process(spec, cfg, prefetch=False, realtime=True)
     assert not isinstance(src, ProcessSource)
+
+
+def test_the_console_reads_such_a_replay_continuously(cfg, tmp_path):
+    # The console's reader asks for frames back to back ("latest" feed): each request is answered with the
+    # child's newest frame, so the newest frame is already received when the pipeline takes one (asking just in
+    # time, "demand", left it one transfer and a slot wait older: source leg p50 15-16 -> 9-12 ms on a 30 fps bag).
+    from server.console.loop import CameraPaced, resolve_feed_mode
+
+    spec = f"frames:{_recording(tmp_path / 'rec')}?fps={FPS:g}"
+    src = open_source_process(spec, cfg, prefetch=False, realtime=True, latest=True)
+    try:
+        assert resolve_feed_mode("auto", src) == "latest"
+        assert resolve_feed_mode("demand", src) == "demand"
+    finally:
+        src.close()
+    inproc = open_source_process(spec, cfg, prefetch=False, realtime=True)
+    assert resolve_feed_mode("auto", inproc) == "demand"           # a recording read on request (safear run)
+    assert resolve_feed_mode("auto", CameraPaced(inproc)) == "latest"
