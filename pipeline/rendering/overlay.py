@@ -525,7 +525,7 @@ class OverlayRenderer:
         """
         owner, layer, mask = self._scratch[eye]
         # The fragments depend on the pose alone. ``safear serve`` presents every camera frame against the newest
-        # perception's registration, so consecutive frames often share a pose (measured: 1 in 4-5 frames on this
+        # perception's registration, so consecutive frames often share a pose (measured: about 1 frame in 4 on this
         # CPU); they reuse the last rasterisation of that eye (4.7 of the presenter's 12 ms a frame, both eyes).
         key = np.ascontiguousarray(T_cam_preop, np.float64).tobytes()
         cached = self._spans_cache.get(eye)
