@@ -11,7 +11,7 @@ import { LatencyBudget } from "./budget.js";
 
 const $ = (id) => document.getElementById(id);
 const shown = new Map();
-/** Set an element's text (or HTML) only when it changed: panels refresh at 4 Hz. */
+/** Set an element's text (or HTML) only when it changed: panels refresh at 2 Hz. */
 function put(id, value, html = false) {
   if (shown.get(id) === value) return;
   shown.set(id, value);
@@ -235,7 +235,11 @@ function renderCalibration(cal) {
   $("card-calibration").classList.toggle("uncalibrated", missing.size > 0);
 }
 
-// ---------------------------------------------------------------------------------- panels (4 Hz)
+// ---------------------------------------------------------------------------------- panels (2 Hz)
+// Numbers for reading, not for safety (the gauges and the eyes' NO DATA follow every frame). At 4 Hz their
+// updates cost the browser ~2.5 ms of CPU per video frame in software compositing (measured on the 2-core
+// target, the operator page at 28 fps: 18.5 ms with the panels, 16.1 without), CPU the console on the same
+// laptop needs; 2 Hz halves that.
 const STAGE_ORDER = ["preprocess", "disparity", "segmentation", "reconstruction", "registration", "distance", "rendering", "total"];
 function renderPanels() {
   const conn = $("conn");
@@ -324,7 +328,7 @@ function renderPanels() {
     setData(eyes[side].querySelector(".seq"), st ? `#${st.lastSeq}` : "");
   }
 }
-paint.add(renderPanels, 250).start();
+paint.add(renderPanels, 500).start();
 
 async function refreshState() {
   try {
