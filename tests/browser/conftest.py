@@ -30,6 +30,9 @@ def browser_static(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser():
+    """Chromium driven from this (the console's) process: right for functional checks. Playwright's client here
+    handles an event per WebSocket message in bursts that take the console's GIL, so the rate test
+    (test_serve_rate.py) drives its page from a process of its own instead (page_probe.py)."""
     if not CHROMIUM.exists():
         pytest.skip("Debian chromium not installed (/usr/bin/chromium)")
     try:

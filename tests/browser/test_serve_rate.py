@@ -1,5 +1,6 @@
 """Issue 17's measurement: the real pipeline inside the console at camera rate, to one operator page in headless
-Chromium plus remote viewers (Python clients in their own process that receive and acknowledge every image,
+Chromium (driven from a process of its own, ``page_probe.py``: Playwright's client must not share the console's
+GIL) plus remote viewers (Python clients in their own process that receive and acknowledge every image,
 ``remote_viewers.py``), first on the built-in simulated source (its cached clip), then on a 30 fps ROS bag
 recording made with the simulator's exporter (no simulator beside the pipeline).
 
@@ -23,12 +24,14 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from console_live import ARTIFACTS, QUIET_MACHINE, LiveConsole, free_port, load_text, measure, wait_js
+from console_live import (ARTIFACTS, CHROMIUM, QUIET_MACHINE, LiveConsole, cpu_seconds, cpu_used, free_port,
+                          load_text)
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -43,27 +46,12 @@ FLOOR = {"fps": 0.5, "remote_p95_ms": 3000.0, "page_p95_ms": 3000.0, "no_data": 
 """On a shared, loaded machine: frames keep coming to everyone, nothing backlogs (ages bounded), and every
 viewer gets at least ``share`` of the frames the pipeline published (the fan-out keeps up)."""
 
-NO_DATA_SAMPLER = """() => {
-  const nd = { n: 0, any: 0, eyes: 0, gauges: 0, reasons: {} };
-  window.__noData = nd;
-  clearInterval(window.__noDataTimer);
-  window.__noDataTimer = setInterval(() => {
-    const s = window.safearStats, stale = s.stale, g = s.gauges;
-    nd.n += 1;
-    const eye = stale.left || stale.right;
-    let gauge = false;
-    for (const k of ["psm1", "psm2"]) {
-      if (g[k] && g[k].mm === null) {
-        gauge = true;
-        const why = String(g[k].reason || "unknown").split(" (")[0];
-        nd.reasons[why] = (nd.reasons[why] || 0) + 1;
-      }
-    }
-    if (eye) nd.eyes += 1;
-    if (gauge) nd.gauges += 1;
-    if (eye || gauge) nd.any += 1;
-  }, 100);
-}"""
+@pytest.fixture(scope="module", autouse=True)
+def _chromium():
+    """The page runs in page_probe.py's own Chromium (not conftest's ``browser``): skip as that would."""
+    if not CHROMIUM.exists():
+        pytest.skip("Debian chromium not installed (/usr/bin/chromium)")
+    pytest.importorskip("playwright", reason="playwright not installed")
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +88,47 @@ def _viewers(console: LiveConsole, seconds: float) -> subprocess.Popen:
                              "--warmup", "1.0"], stdout=subprocess.PIPE, text=True)
 
 
-def _measure_case(browser, console: LiveConsole, label: str, shot: str, *, ends_at: float | None = None) -> dict:
+def _page_probe(console: LiveConsole, shot: str) -> subprocess.Popen:
+    """The operator page in Chromium, driven from a process of its own (``page_probe.py`` says why)."""
+    script = Path(__file__).with_name("page_probe.py")
+    return subprocess.Popen([sys.executable, str(script), console.url + "/", "--screenshot",
+                             str(ARTIFACTS / f"serve_rate_{shot}.png")],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def _probe_line(probe: subprocess.Popen, timeout_s: float) -> dict:
+    """The probe's next JSON line (fails with what it said when it ends or says nothing in time)."""
+    box: list[str] = []
+    reader = threading.Thread(target=lambda: box.append(probe.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    assert box and box[0].strip(), f"the page probe said nothing in {timeout_s:.0f} s (exit {probe.poll()})"
+    msg = json.loads(box[0])
+    assert "error" not in msg, f"page probe: {msg['error']} (page errors: {msg.get('errors')})"
+    return msg
+
+
+def _chromium_seconds(probe: subprocess.Popen) -> float:
+    """CPU (user + system, s) used so far by the probe's Chromium processes (not its Python, not Playwright's
+    driver: the browser's own cost, as on an operator's machine)."""
+    import psutil
+
+    total = 0.0
+    for proc in psutil.Process(probe.pid).children(recursive=True):
+        try:
+            if "chrom" in proc.name() or "headless" in proc.name():
+                c = proc.cpu_times()
+                total += c.user + c.system
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            pass
+    return total
+
+
+def _measure_case(console: LiveConsole, label: str, shot: str, *, ends_at: float | None = None) -> dict:
     """``ends_at``: the wall time by which the source will have run out (a recording replayed as a camera), so
     the window is shortened to fit (printed); None for an endless source."""
+    import psutil
+
     deadline = time.time() + 240  # the clip's first render, the bag's index, the first global registration
     while console.state()["engine"]["frames"] < 10:
         state = console.state()["engine"]
@@ -112,13 +138,9 @@ def _measure_case(browser, console: LiveConsole, label: str, shot: str, *, ends_
                         "on this loaded machine")
         assert state["state"] not in ("error", "ended"), state
         time.sleep(0.5)
-    page = browser.new_page(viewport={"width": 1600, "height": 1000})
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
+    probe = _page_probe(console, shot)
     try:
-        page.goto(console.url + "/")
-        wait_js(page, "window.safearStats && window.safearStats.video.sides.left && "
-                      "window.safearStats.video.sides.left.frames > 10", 60)
+        _probe_line(probe, 120)  # {"ready": true}: the page draws
         window = WINDOW_S if ends_at is None else min(WINDOW_S, ends_at - time.time() - 3.0)
         if window < 8.0:
             msg = f"the recording has {window:.0f} s left once the pipeline is warm ({load_text()})"
@@ -128,34 +150,38 @@ def _measure_case(browser, console: LiveConsole, label: str, shot: str, *, ends_
         label = f"{label}, {window:.0f} s"
         viewers = _viewers(console, window)
         time.sleep(1.0 + WARMUP_S)  # the viewers connect and warm up (they count after their own 1 s)
-        page.evaluate(NO_DATA_SAMPLER)
+        seconds = window - WARMUP_S
         engine0 = console.state()["engine"]
-        frames0, t0 = engine0["frames"], time.time()
-        perceived0 = (engine0.get("perception") or {}).get("frames", 0)
-        import psutil
-
+        frames0, perceived0 = engine0["frames"], (engine0.get("perception") or {}).get("frames", 0)
         vproc = psutil.Process(viewers.pid)
-        v0 = sum(vproc.cpu_times()[:2])
-        snap = measure([page], window - WARMUP_S)[0]
-        viewers_cores = (sum(vproc.cpu_times()[:2]) - v0) / snap["window_s"]
-        nd = page.evaluate("clearInterval(window.__noDataTimer), window.__noData")
+        cpu0, v0, c0, t0 = cpu_seconds(), sum(vproc.cpu_times()[:2]), _chromium_seconds(probe), time.perf_counter()
+        probe.stdin.write(f"go {seconds}\n")
+        probe.stdin.flush()
+        time.sleep(seconds)
+        cpu1, v1, c1 = cpu_seconds(), sum(vproc.cpu_times()[:2]), _chromium_seconds(probe)
+        wall = time.perf_counter() - t0
         engine = console.state()["engine"]
-        frames = engine["frames"] - frames0
-        elapsed = time.time() - t0
-        pipeline_fps = frames / elapsed
-        # [server] present = "every_frame": stages 2-5 run beside the presenter; their rate over the window
-        perception = engine.get("perception")
-        perception_fps = None if not perception else (perception["frames"] - perceived0) / elapsed
-        stage = page.evaluate("window.safearStats.budget || null")
+        got = _probe_line(probe, 60)
         out, _ = viewers.communicate(timeout=window + 60)
         remote = json.loads(out)
-        page.screenshot(path=str(ARTIFACTS / f"serve_rate_{shot}.png"))  # the latency budget card included
     finally:
-        page.close()
+        if probe.poll() is None:
+            try:
+                probe.wait(30)
+            except subprocess.TimeoutExpired:
+                probe.kill()
+    snap, nd = got["snapshot"], got["no_data"]
+    snap["cpu_server_s"], snap["cpu_sim_s"], snap["cpu_browser_s"] = cpu_used(cpu0, cpu1)
+    snap["cpu_cores"] = (snap["cpu_server_s"] + snap["cpu_sim_s"] + snap["cpu_browser_s"]) / wall
+    snap["window_s"] = wall
+    frames = engine["frames"] - frames0
+    pipeline_fps = frames / wall
+    # [server] present = "every_frame": stages 2-5 run beside the presenter; their rate over the window
+    perception = engine.get("perception")
+    perception_fps = None if not perception else (perception["frames"] - perceived0) / wall
     result = {"label": label, "pipeline_fps": pipeline_fps, "perception_fps": perception_fps, "engine": engine,
-              "page": snap, "no_data": nd,
-              "remote": remote, "budget": stage, "errors": errors, "frames": frames,
-              "viewers_cores": viewers_cores}
+              "page": snap, "no_data": nd, "remote": remote, "budget": got["budget"], "errors": got["errors"],
+              "frames": frames, "viewers_cores": (v1 - v0) / wall, "chromium_cores": (c1 - c0) / wall}
     _print(result)
     return result
 
@@ -181,7 +207,7 @@ def _print(r: dict) -> None:
     cores = os.cpu_count() or 1
     n = max(r["frames"], 1)
     console_ms = page["cpu_server_s"] * 1e3 / n
-    chromium_cores = max(page["cpu_browser_cores"] - r["viewers_cores"], 0.0)
+    chromium_cores = r["chromium_cores"]
     chromium_ms = chromium_cores * page["window_s"] * 1e3 / n
     viewers_ms = r["viewers_cores"] * page["window_s"] * 1e3 / n
     low = cores * 1e3 / max(console_ms + chromium_ms + viewers_ms, 1e-6)
@@ -234,17 +260,17 @@ def _check(r: dict) -> None:
                 assert s["fps"] >= FLOOR["share"] * published, f"viewer {i} {name}: {s['fps']:.1f} of {published:.1f} fps"
 
 
-def test_serve_rate_on_the_simulated_source(browser, serve_cfg, browser_static):
+def test_serve_rate_on_the_simulated_source(serve_cfg, browser_static):
     console = LiveConsole(serve_cfg, port=free_port(), static_dir=browser_static, source="sim").start()
     try:
-        r = _measure_case(browser, console, f"serve, simulated source (clip), 1 page + {VIEWERS} viewers", "sim")
+        r = _measure_case(console, f"serve, simulated source (clip), 1 page + {VIEWERS} viewers", "sim")
     finally:
         console.stop()
     _check(r)
 
 
 @pytest.mark.timeout(1800)  # the first run exports the recording (~70 ms of CPU a frame, 1590-2790 frames)
-def test_serve_rate_on_a_30fps_recording(browser, serve_cfg, browser_static, recording):
+def test_serve_rate_on_a_30fps_recording(serve_cfg, browser_static, recording):
     # As the export's manifest replays it: its calibration (camera, hand-eye, hand-hand) and pre-op model.
     manifest = json.loads((recording / "manifest.json").read_text())
     cfg = serve_cfg.updated({"camera": {"calibration": str(recording / manifest["calibration"])},
@@ -255,7 +281,7 @@ def test_serve_rate_on_a_30fps_recording(browser, serve_cfg, browser_static, rec
     console = LiveConsole(cfg, port=free_port(), static_dir=browser_static, source=f"rosbag:{recording}").start()
     try:
         assert console.loop.source_spec is None or console.loop.source_spec.startswith("rosbag:")
-        r = _measure_case(browser, console, f"serve, 30 fps ROS bag replay, 1 page + {VIEWERS} viewers", "rosbag",
+        r = _measure_case(console, f"serve, 30 fps ROS bag replay, 1 page + {VIEWERS} viewers", "rosbag",
                           ends_at=ends_at)
     finally:
         console.stop()
