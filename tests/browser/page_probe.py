@@ -79,11 +79,11 @@ def main() -> int:
             page = browser.new_page(viewport={"width": width, "height": height})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(args.url)
             try:
+                page.goto(args.url)
                 page.wait_for_function(READY, timeout=args.ready_timeout * 1e3, polling=100)
             except Exception as exc:
-                _emit({"error": f"the page drew no frames in {args.ready_timeout:.0f} s: {exc}", "errors": errors})
+                _emit({"error": f"the page did not load or drew no frames in {args.ready_timeout:.0f} s: {exc}", "errors": errors})
                 return 1
             _emit({"ready": True})
             line = sys.stdin.readline().split()

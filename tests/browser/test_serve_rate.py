@@ -167,6 +167,10 @@ def _measure_case(console: LiveConsole, label: str, shot: str, *, ends_at: float
     finally:
         if probe.poll() is None:
             try:
+                probe.stdin.close()  # a probe still waiting for "go" reads EOF and ends
+            except OSError:
+                pass
+            try:
                 probe.wait(30)
             except subprocess.TimeoutExpired:
                 probe.kill()
@@ -198,6 +202,8 @@ def _print(r: dict) -> None:
     print(f"  operator page: display {page['window_fps']:.1f} fps per eye; capture-to-display p50 {lat['p50']:.0f} ms, "
           f"p95 {lat['p95']:.0f} ms, max {lat['max']:.0f} ms over {lat['n']} images; NO DATA {100 * frac:.1f} % of "
           f"{nd['n']} samples (eyes {nd['eyes']}, gauges {nd['gauges']}: {nd['reasons']})")
+    if nd.get("at_ms"):  # when, in the window: a burst at one moment reads differently from a steady trickle
+        print("  NO DATA samples at (s into the window): " + ", ".join(f"{t / 1e3:.1f}" for t in nd["at_ms"][:30]))
     # Where the CPU went (less load-dependent than the rates): the console process per published frame (loop,
     # pipeline, encoder, server, viser), Chromium and the viewers' process per frame and in cores. The rate the
     # machine's cores would allow if nothing else ran lies between: all of the console's, Chromium's and the
