@@ -83,7 +83,8 @@ def main() -> int:
                 page.goto(args.url)
                 page.wait_for_function(READY, timeout=args.ready_timeout * 1e3, polling=100)
             except Exception as exc:
-                _emit({"error": f"the page did not load or drew no frames in {args.ready_timeout:.0f} s: {exc}", "errors": errors})
+                _emit({"error": f"the page did not load or drew no frames in {args.ready_timeout:.0f} s: {exc}",
+                       "errors": errors})
                 return 1
             _emit({"ready": True})
             line = sys.stdin.readline().split()
